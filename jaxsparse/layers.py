@@ -1,0 +1,411 @@
+"""Building blocks shared by VGGT and pi3: norms, MLP, attention with qk-norm and 2D RoPE,
+pre-norm transformer blocks, stacked (scanned) block lists and the DINOv2 patch encoder.
+
+Parameters are stored in float32 (`param_dtype`) and cast to the compute `dtype` where they are
+used; norms and softmax statistics accumulate in at least float32 (float64 in x64 mode).
+Activations are channels-last: tokens `[..., T, C]`, images `[N, H, W, C]`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from jaxsparse import attention as attn_lib
+
+Array = jax.Array
+PARAM_DTYPE = jnp.float32
+
+
+def accum_dtype(dtype: Any) -> Any:
+    """Dtype for statistics: at least float32, float64 stays float64."""
+    return jnp.promote_types(dtype, jnp.float32)
+
+
+def gelu(x: Array) -> Array:
+    return jax.nn.gelu(x, approximate=False)
+
+
+def dense_init() -> Callable:
+    return nnx.initializers.lecun_normal()
+
+
+class LayerNorm(nnx.Module):
+    """LayerNorm over the last axis, computed in `accum_dtype` (two-pass variance)."""
+
+    def __init__(self, dim: int, eps: float, *, affine: bool = True, dtype: Any = jnp.float32):
+        self.eps = eps
+        self.dtype = dtype
+        self.scale = nnx.Param(jnp.ones((dim,), PARAM_DTYPE)) if affine else None
+        self.bias = nnx.Param(jnp.zeros((dim,), PARAM_DTYPE)) if affine else None
+
+    def __call__(self, x: Array) -> Array:
+        acc = accum_dtype(x.dtype)
+        x32 = x.astype(acc)
+        mean = jnp.mean(x32, axis=-1, keepdims=True)
+        centred = x32 - mean
+        var = jnp.mean(centred * centred, axis=-1, keepdims=True)
+        y = centred * jax.lax.rsqrt(var + self.eps)
+        if self.scale is not None:
+            y = y * self.scale[...].astype(acc) + self.bias[...].astype(acc)
+        return y.astype(self.dtype)
+
+
+def linear(din: int, dout: int, *, dtype: Any, rngs: nnx.Rngs, use_bias: bool = True) -> nnx.Linear:
+    return nnx.Linear(
+        din, dout, use_bias=use_bias, dtype=dtype, param_dtype=PARAM_DTYPE, kernel_init=dense_init(), rngs=rngs
+    )
+
+
+class Mlp(nnx.Module):
+    """fc1 -> exact GELU -> fc2."""
+
+    def __init__(self, dim: int, hidden: int, out: int | None = None, *, dtype: Any, rngs: nnx.Rngs):
+        self.fc1 = linear(dim, hidden, dtype=dtype, rngs=rngs)
+        self.fc2 = linear(hidden, out or dim, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x: Array) -> Array:
+        return self.fc2(gelu(self.fc1(x)))
+
+
+class LayerScale(nnx.Module):
+    def __init__(self, dim: int, init_value: float):
+        self.gamma = nnx.Param(jnp.full((dim,), init_value, PARAM_DTYPE))
+
+    def __call__(self, x: Array) -> Array:
+        return x * self.gamma[...].astype(x.dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# 2D rotary position embedding
+
+
+def patch_positions(grid_h: int, grid_w: int, num_special: int) -> np.ndarray:
+    """Per-frame RoPE positions `[num_special + h*w, 2]` as (y, x): specials at 0, patches from 1."""
+    ys, xs = np.meshgrid(np.arange(grid_h), np.arange(grid_w), indexing="ij")
+    patches = np.stack([ys.reshape(-1), xs.reshape(-1)], axis=-1) + 1
+    return np.concatenate([np.zeros((num_special, 2), np.int64), patches], axis=0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Rope2D:
+    """cos/sin tables `[T, head_dim]` for one frame's tokens (first half rotated by y, second by x)."""
+
+    cos: Array
+    sin: Array
+
+    @classmethod
+    def create(cls, positions: np.ndarray, head_dim: int, base: float, dtype: Any) -> Rope2D:
+        half = head_dim // 2
+        acc = accum_dtype(dtype)
+        inv_freq = 1.0 / (base ** (jnp.arange(0, half, 2, dtype=acc) / half))
+        cos_parts, sin_parts = [], []
+        for axis in range(2):
+            angles = jnp.asarray(positions[:, axis], acc)[:, None] * inv_freq[None, :]
+            angles = jnp.concatenate([angles, angles], axis=-1).astype(dtype)
+            cos_parts.append(jnp.cos(angles))
+            sin_parts.append(jnp.sin(angles))
+        return cls(jnp.concatenate(cos_parts, -1), jnp.concatenate(sin_parts, -1))
+
+    def apply(self, x: Array) -> Array:
+        """x `[..., T, H, D]` with the table's T -> rotated x (half-split pairing per axis)."""
+        half = x.shape[-1] // 2
+        quarter = half // 2
+
+        def rotate(t):  # per axis half: cat(-t[q:], t[:q])
+            return jnp.concatenate([-t[..., quarter:], t[..., :quarter]], axis=-1)
+
+        rotated = jnp.concatenate([rotate(x[..., :half]), rotate(x[..., half:])], axis=-1)
+        cos = self.cos[:, None, :].astype(x.dtype)
+        sin = self.sin[:, None, :].astype(x.dtype)
+        return x * cos + rotated * sin
+
+
+jax.tree_util.register_dataclass(Rope2D, data_fields=["cos", "sin"], meta_fields=[])
+
+
+# ----------------------------------------------------------------------------------------------
+# Attention and blocks
+
+
+@dataclasses.dataclass(frozen=True)
+class BlockConfig:
+    """One pre-norm transformer block: `x += ls1*attn(norm1(x)); x += ls2*mlp(norm2(x))`."""
+
+    dim: int
+    num_heads: int
+    mlp_ratio: float = 4.0
+    norm_eps: float = 1e-5
+    qk_norm: bool = False
+    qk_norm_eps: float = 1e-5
+    layer_scale: float | None = None  # None: no LayerScale parameters
+
+    @property
+    def head_dim(self) -> int:
+        return self.dim // self.num_heads
+
+
+class Attention(nnx.Module):
+    """Fused-qkv multi-head attention with optional per-head qk LayerNorm and 2D RoPE."""
+
+    def __init__(self, cfg: BlockConfig, *, dtype: Any, rngs: nnx.Rngs):
+        self.num_heads = cfg.num_heads
+        self.qkv = linear(cfg.dim, 3 * cfg.dim, dtype=dtype, rngs=rngs)
+        self.proj = linear(cfg.dim, cfg.dim, dtype=dtype, rngs=rngs)
+        if cfg.qk_norm:
+            self.q_norm = LayerNorm(cfg.head_dim, cfg.qk_norm_eps, dtype=dtype)
+            self.k_norm = LayerNorm(cfg.head_dim, cfg.qk_norm_eps, dtype=dtype)
+        else:
+            self.q_norm = self.k_norm = None
+
+    def project_qkv(self, x: Array, rope: Rope2D | None) -> tuple[Array, Array, Array]:
+        """x `[N, T, C]` -> q, k, v `[N, T, H, D]` after qk-norm and RoPE."""
+        n, t, c = x.shape
+        qkv = self.qkv(x).reshape(n, t, 3, self.num_heads, c // self.num_heads)
+        q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        if self.q_norm is not None:
+            q, k = self.q_norm(q), self.k_norm(k)
+        if rope is not None:
+            q, k = rope.apply(q), rope.apply(k)
+        return q, k, v
+
+    def output(self, o: Array) -> Array:
+        n, t, h, d = o.shape
+        return self.proj(o.reshape(n, t, h * d))
+
+
+Stats = dict[str, Array]
+# attend(q, k, v) with q/k/v `[N, T, H, D]` -> (out `[N, T, H, D]`, stats)
+AttendFn = Callable[[Array, Array, Array], tuple[Array, Stats]]
+
+
+def dense_attend(q: Array, k: Array, v: Array) -> tuple[Array, Stats]:
+    return attn_lib.frame_attention(q, k, v), attn_lib.empty_stats()
+
+
+class Block(nnx.Module):
+    """Pre-norm ViT block; the attention call is injected so one block type serves frame,
+    global (dense or sparse) and plain attention."""
+
+    def __init__(self, cfg: BlockConfig, *, dtype: Any, rngs: nnx.Rngs):
+        self.norm1 = LayerNorm(cfg.dim, cfg.norm_eps, dtype=dtype)
+        self.attn = Attention(cfg, dtype=dtype, rngs=rngs)
+        self.norm2 = LayerNorm(cfg.dim, cfg.norm_eps, dtype=dtype)
+        self.mlp = Mlp(cfg.dim, int(cfg.dim * cfg.mlp_ratio), dtype=dtype, rngs=rngs)
+        if cfg.layer_scale is not None:
+            self.ls1 = LayerScale(cfg.dim, cfg.layer_scale)
+            self.ls2 = LayerScale(cfg.dim, cfg.layer_scale)
+        else:
+            self.ls1 = self.ls2 = None
+
+    def __call__(
+        self,
+        x: Array,
+        rope: Rope2D | None = None,
+        attend: AttendFn = dense_attend,
+        group: int = 1,
+    ) -> tuple[Array, Stats]:
+        """x `[N, T, C]`. `group` > 1 attends over groups of `group` consecutive rows of the
+        batch jointly (the global attention of `group` frames: `[N/group, group*T]` tokens);
+        RoPE is applied per row before grouping, so positions repeat across frames."""
+        q, k, v = self.attn.project_qkv(self.norm1(x), rope)
+        n, t, h, d = q.shape
+        if group > 1:
+            q, k, v = (a.reshape(n // group, group * t, h, d) for a in (q, k, v))
+        o, stats = attend(q, k, v)
+        branch = self.attn.output(o.reshape(n, t, h, d))
+        x = x + (self.ls1(branch) if self.ls1 is not None else branch)
+        branch = self.mlp(self.norm2(x))
+        x = x + (self.ls2(branch) if self.ls2 is not None else branch)
+        return x, stats
+
+
+# ----------------------------------------------------------------------------------------------
+# Stacked blocks: parameters with a leading layer axis, run with lax.scan (compiled once)
+
+
+def create_stack(make: Callable[[nnx.Rngs], nnx.Module], count: int, rngs: nnx.Rngs) -> nnx.Module:
+    """`count` modules built by `make`, stored as one module whose params have a leading layer axis."""
+
+    @nnx.split_rngs(splits=count)
+    @nnx.vmap(in_axes=(0,), out_axes=0)
+    def build(r: nnx.Rngs):
+        return make(r)
+
+    return build(rngs)
+
+
+def slice_layers(state: nnx.State, start: int, stop: int) -> nnx.State:
+    return jax.tree.map(lambda a: a[start:stop], state)
+
+
+def scan_stack(
+    stacks: nnx.Module | tuple[nnx.Module, ...],
+    carry: Any,
+    step: Callable[[Any, Any, Any], tuple[Any, Any]],
+    xs: Any = None,
+    start: int = 0,
+    stop: int | None = None,
+) -> tuple[Any, Any]:
+    """Run `step(layer, carry, x) -> (carry, y)` over layers `[start, stop)` with one lax.scan.
+
+    `stacks` is a stacked module (from `create_stack`) or a tuple of them scanned in lockstep;
+    `step` then gets one layer, or the tuple of the layers with the same index.
+    """
+    single = not isinstance(stacks, tuple)
+    stacks = (stacks,) if single else stacks
+    splits = [nnx.split(s) for s in stacks]
+    count = jax.tree.leaves(splits[0][1])[0].shape[0]
+    stop = count if stop is None else stop
+    states = tuple(slice_layers(state, start, stop) for _, state in splits)
+
+    def body(c, inputs):
+        layer_states, x = inputs
+        layers = tuple(nnx.merge(g, st) for (g, _), st in zip(splits, layer_states, strict=True))
+        return step(layers[0] if single else layers, c, x)
+
+    return jax.lax.scan(body, carry, (states, xs))
+
+
+def run_blocks(stack: nnx.Module, x: Array, rope: Rope2D | None = None) -> Array:
+    """Plain dense stack of `Block`s over x `[N, T, C]`."""
+
+    def step(block, h, _):
+        h, _ = block(h, rope)
+        return h, None
+
+    x, _ = scan_stack(stack, x, step)
+    return x
+
+
+# ----------------------------------------------------------------------------------------------
+# DINOv2 ViT/14 patch encoder with registers
+
+
+@dataclasses.dataclass(frozen=True)
+class DinoConfig:
+    """DINOv2 ViT with registers as VGGT and pi3 build it (antialiased bicubic pos-embed resize)."""
+
+    embed_dim: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 4
+    patch_size: int = 14
+    img_size: int = 518
+    init_values: float = 1.0
+    norm_eps: float = 1e-6
+    mask_token: bool = True  # VGGT keeps the (unused) mask token, pi3 deletes it
+
+    @property
+    def grid(self) -> int:
+        return self.img_size // self.patch_size
+
+    def block(self) -> BlockConfig:
+        return BlockConfig(
+            dim=self.embed_dim,
+            num_heads=self.num_heads,
+            mlp_ratio=self.mlp_ratio,
+            norm_eps=self.norm_eps,
+            layer_scale=self.init_values,
+        )
+
+
+class PatchEmbed(nnx.Module):
+    def __init__(self, patch: int, dim: int, *, dtype: Any, rngs: nnx.Rngs):
+        self.proj = nnx.Conv(
+            3,
+            dim,
+            (patch, patch),
+            strides=(patch, patch),
+            padding="VALID",
+            dtype=dtype,
+            param_dtype=PARAM_DTYPE,
+            rngs=rngs,
+        )
+
+    def __call__(self, images: Array) -> Array:
+        """images `[N, H, W, 3]` -> patch tokens `[N, h*w, C]` in row-major order."""
+        x = self.proj(images)
+        return x.reshape(x.shape[0], -1, x.shape[-1])
+
+
+def resize_pos_embed(pos_embed: Array, grid_hw: tuple[int, int], image_hw: tuple[int, int]) -> Array:
+    """pos_embed `[1, 1+M*M, C]` -> `[1, 1+h*w, C]`: antialiased bicubic (a=-0.5) of the patch
+    grid, computed in at least float32; identity for the native square grid."""
+    n = pos_embed.shape[1] - 1
+    h, w = grid_hw
+    if h * w == n and image_hw[0] == image_hw[1]:
+        return pos_embed
+    m = int(math.isqrt(n))
+    acc = accum_dtype(pos_embed.dtype)
+    grid = pos_embed[0, 1:].astype(acc).reshape(m, m, -1)
+    resized = jax.image.resize(grid, (h, w, grid.shape[-1]), method="bicubic", antialias=True)
+    return jnp.concatenate([pos_embed[:, :1].astype(acc), resized.reshape(1, h * w, -1)], axis=1)
+
+
+class DinoEncoder(nnx.Module):
+    """DINOv2 encoder: returns the final-norm patch tokens `[N, h*w, C]` (`x_norm_patchtokens`)."""
+
+    def __init__(self, cfg: DinoConfig, *, dtype: Any, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.dtype = dtype
+        c = cfg.embed_dim
+        self.patch_embed = PatchEmbed(cfg.patch_size, c, dtype=dtype, rngs=rngs)
+        self.cls_token = nnx.Param(jnp.zeros((1, 1, c), PARAM_DTYPE))
+        self.pos_embed = nnx.Param(jax.random.normal(rngs.params(), (1, 1 + cfg.grid**2, c)) * 0.02)
+        self.register_tokens = nnx.Param(jnp.zeros((1, cfg.num_register_tokens, c), PARAM_DTYPE))
+        self.mask_token = nnx.Param(jnp.zeros((1, c), PARAM_DTYPE)) if cfg.mask_token else None
+        block_cfg = cfg.block()
+        self.blocks = create_stack(lambda r: Block(block_cfg, dtype=dtype, rngs=r), cfg.depth, rngs)
+        self.norm = LayerNorm(c, cfg.norm_eps, dtype=dtype)
+
+    def tokens_in(self, images: Array) -> Array:
+        """images `[N, H, W, 3]` (normalized) -> `[N, 1+R+h*w, C]` = [cls | registers | patches]."""
+        n, height, width, _ = images.shape
+        grid = (height // self.cfg.patch_size, width // self.cfg.patch_size)
+        x = self.patch_embed(images.astype(self.dtype))
+        cls = jnp.broadcast_to(self.cls_token[...].astype(x.dtype), (n, 1, x.shape[-1]))
+        x = jnp.concatenate([cls, x], axis=1)
+        x = x + resize_pos_embed(self.pos_embed[...], grid, (height, width)).astype(x.dtype)
+        regs = jnp.broadcast_to(self.register_tokens[...].astype(x.dtype), (n,) + self.register_tokens.shape[1:])
+        return jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)
+
+    def __call__(self, images: Array) -> Array:
+        x = run_blocks(self.blocks, self.tokens_in(images))
+        return self.norm(x)[:, 1 + self.cfg.num_register_tokens :]
+
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def normalize_images(images: Array, dtype: Any) -> Array:
+    """images in [0, 1], channels last -> ImageNet-normalized, in `dtype` (at least float32 math)."""
+    acc = accum_dtype(dtype)
+    mean = jnp.asarray(IMAGENET_MEAN, acc)
+    std = jnp.asarray(IMAGENET_STD, acc)
+    return ((images.astype(acc) - mean) / std).astype(dtype)
+
+
+def chunked_map(fn: Callable[[Any], Any], xs: Any, chunk: int) -> Any:
+    """Apply the batched `fn` to the pytree `xs` in chunks of `chunk` rows along axis 0 (bounds
+    the working set, like upstream's frame chunking); exact because `fn` treats rows independently."""
+    n = jax.tree.leaves(xs)[0].shape[0]
+    if n <= chunk:
+        return fn(xs)
+    full = (n // chunk) * chunk
+    body = jax.tree.map(lambda a: a[:full].reshape((n // chunk, chunk) + a.shape[1:]), xs)
+    out = jax.lax.map(fn, body)
+    out = jax.tree.map(lambda a: a.reshape((full,) + a.shape[2:]), out)
+    if full == n:
+        return out
+    rest = fn(jax.tree.map(lambda a: a[full:], xs))
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), out, rest)

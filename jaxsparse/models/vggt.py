@@ -1,0 +1,342 @@
+"""VGGT (facebookresearch/vggt) in Flax NNX: DINOv2 patch encoder, alternating frame/global
+aggregator, iterative camera head and DPT depth/point heads.
+
+Input images `[B, S, H, W, 3]` in [0, 1] (H, W multiples of 14); outputs are channels-last with
+the upstream names. Global attention goes through `jaxsparse.attention.global_attention`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from jaxsparse import attention as attn_lib
+from jaxsparse import geometry
+from jaxsparse.layers import (
+    PARAM_DTYPE,
+    Block,
+    BlockConfig,
+    DinoConfig,
+    DinoEncoder,
+    LayerNorm,
+    Mlp,
+    Rope2D,
+    chunked_map,
+    create_stack,
+    linear,
+    normalize_images,
+    patch_positions,
+    scan_stack,
+)
+from jaxsparse.models.dpt import DPTConfig, DPTHead
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraHeadConfig:
+    trunk_depth: int = 4
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    init_values: float = 0.01
+    iterations: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class VGGTConfig:
+    """VGGT architecture; the defaults are VGGT-1B."""
+
+    embed_dim: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 4
+    qk_norm: bool = True
+    rope_freq: float = 100.0
+    init_values: float = 0.01
+    patch_size: int = 14
+    dino: DinoConfig = DinoConfig()
+    camera: CameraHeadConfig | None = CameraHeadConfig()
+    depth_head: DPTConfig | None = DPTConfig(output_dim=2, activation="exp")
+    point_head: DPTConfig | None = DPTConfig(output_dim=4, activation="inv_log")
+    dtype: str = "float32"  # compute dtype of the aggregator
+    head_dtype: str = "float32"  # upstream runs the heads in float32 even under autocast
+    frames_chunk_size: int = 8
+
+    @property
+    def num_special(self) -> int:
+        return 1 + self.num_register_tokens
+
+    def block(self) -> BlockConfig:
+        return BlockConfig(
+            dim=self.embed_dim,
+            num_heads=self.num_heads,
+            mlp_ratio=self.mlp_ratio,
+            norm_eps=1e-5,
+            qk_norm=self.qk_norm,
+            qk_norm_eps=1e-5,
+            layer_scale=self.init_values,
+        )
+
+    def kept_layers(self) -> tuple[int, ...]:
+        """Aggregator layers the heads read: the DPT layers and the last one (camera head)."""
+        keep = {self.depth - 1}
+        for head in (self.depth_head, self.point_head):
+            if head is not None:
+                keep.update(head.layers)
+        return tuple(sorted(keep))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> VGGTConfig:
+        data = dict(data)
+        data["dino"] = DinoConfig(**data["dino"])
+        for key, sub in (("camera", CameraHeadConfig), ("depth_head", DPTConfig), ("point_head", DPTConfig)):
+            if data.get(key) is not None:
+                value = dict(data[key])
+                if sub is DPTConfig:
+                    value["out_channels"] = tuple(value["out_channels"])
+                    value["layers"] = tuple(value["layers"])
+                data[key] = sub(**value)
+        return cls(**data)
+
+
+def small_config() -> VGGTConfig:
+    """A small VGGT (~12M parameters) for smoke tests, demos and benchmarks on CPU."""
+    return VGGTConfig(
+        embed_dim=256,
+        depth=6,
+        num_heads=4,
+        dino=DinoConfig(embed_dim=256, depth=4, num_heads=4),
+        camera=CameraHeadConfig(trunk_depth=2, num_heads=4, mlp_ratio=2.0),
+        depth_head=DPTConfig(output_dim=2, activation="exp", features=64, out_channels=(32, 64, 128, 128),
+                             layers=(1, 3, 4, 5)),
+        point_head=DPTConfig(output_dim=4, activation="inv_log", features=64, out_channels=(32, 64, 128, 128),
+                             layers=(1, 3, 4, 5)),
+    )
+
+
+class Aggregator(nnx.Module):
+    """Patch encoder + `depth` rounds of (frame block, global block)."""
+
+    def __init__(self, cfg: VGGTConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        dtype = jnp.dtype(cfg.dtype)
+        self.dtype = dtype
+        self.patch_embed = DinoEncoder(cfg.dino, dtype=dtype, rngs=rngs)
+        c = cfg.embed_dim
+        # index 0 along axis 1 is used for the first frame of each sequence, index 1 for the others
+        self.camera_token = nnx.Param(jax.random.normal(rngs.params(), (1, 2, 1, c)) * 1e-6)
+        self.register_token = nnx.Param(jax.random.normal(rngs.params(), (1, 2, cfg.num_register_tokens, c)) * 1e-6)
+        block = cfg.block()
+        self.frame_blocks = create_stack(lambda r: Block(block, dtype=dtype, rngs=r), cfg.depth, rngs)
+        self.global_blocks = create_stack(lambda r: Block(block, dtype=dtype, rngs=r), cfg.depth, rngs)
+
+    def special_tokens(self, batch: int, frames: int) -> Array:
+        """`[B*S, 1+R, C]`: camera then register tokens, first-frame variant for frame 0."""
+        tokens = jnp.concatenate([self.camera_token[...], self.register_token[...]], axis=2)
+        first = tokens[:, :1]
+        others = jnp.broadcast_to(tokens[:, 1:], (1, frames - 1) + tokens.shape[2:])
+        per_frame = jnp.concatenate([first, others], axis=1)
+        per_frame = jnp.broadcast_to(per_frame, (batch,) + per_frame.shape[1:])
+        return per_frame.reshape((batch * frames,) + tokens.shape[2:]).astype(self.dtype)
+
+    def tokens_in(self, images: Array) -> Array:
+        """images `[B, S, H, W, 3]` in [0, 1] -> tokens `[B*S, P, C]` entering frame block 0."""
+        b, s, h, w, _ = images.shape
+        x = normalize_images(images.reshape(b * s, h, w, 3), self.dtype)
+        patches = self.patch_embed(x)
+        return jnp.concatenate([self.special_tokens(b, s), patches], axis=1)
+
+    def __call__(
+        self, images: Array, sparse: attn_lib.SparseConfig | None = None, keep_all_layers: bool = False
+    ) -> dict[str, Any]:
+        """Returns `layers` (`{index: [B, S, P, 2C]}` for the kept layers, or all of them when
+        `keep_all_layers`) and per-global-layer `attention_stats` (arrays `[depth]`)."""
+        cfg = self.cfg
+        b, s, h, w, _ = images.shape
+        gh, gw = h // cfg.patch_size, w // cfg.patch_size
+        x = self.tokens_in(images)
+        rope = Rope2D.create(patch_positions(gh, gw, cfg.num_special), cfg.embed_dim // cfg.num_heads,
+                             cfg.rope_freq, self.dtype)
+        layout = attn_lib.TokenLayout(frames=s, special=cfg.num_special, patch=gh * gw)
+
+        kept = cfg.kept_layers()
+        slot = np.array([kept.index(i) if i in kept else 0 for i in range(cfg.depth)], np.int32)
+        is_kept = np.array([i in kept for i in range(cfg.depth)])
+        buffer = jnp.zeros((len(kept),) + x.shape[:2] + (2 * x.shape[-1],), x.dtype)
+
+        def make_step(sparse_layer: bool):
+            def global_attend(q, k, v):
+                return attn_lib.global_attention(q, k, v, layout, sparse if sparse_layer else None)
+
+            def step(blocks, carry, xs):
+                frame_block, global_block = blocks
+                tokens, kept_buf = carry
+                layer_slot, keep = xs
+                tokens, _ = frame_block(tokens, rope)
+                frame_out = tokens
+                tokens, stats = global_block(tokens, rope, global_attend, group=s)
+                out = jnp.concatenate([frame_out, tokens], axis=-1)
+                current = jax.lax.dynamic_index_in_dim(kept_buf, layer_slot, keepdims=False)
+                kept_buf = jax.lax.dynamic_update_index_in_dim(
+                    kept_buf, jnp.where(keep, out, current), layer_slot, 0
+                )
+                return (tokens, kept_buf), (stats, out if keep_all_layers else None)
+
+            return step
+
+        carry = (x, buffer)
+        stats_parts, all_parts = [], []
+        for start, stop, sparse_layer in _segments(cfg.depth, sparse):
+            carry, (stats, outs) = scan_stack(
+                (self.frame_blocks, self.global_blocks),
+                carry,
+                make_step(sparse_layer),
+                xs=(slot[start:stop], is_kept[start:stop]),
+                start=start,
+                stop=stop,
+            )
+            stats_parts.append(stats)
+            all_parts.append(outs)
+        _, kept_buf = carry
+        stats = jax.tree.map(lambda *a: jnp.concatenate(a), *stats_parts)
+
+        def frames_view(t):
+            return t.reshape((b, s) + t.shape[1:])
+
+        if keep_all_layers:
+            stacked = jnp.concatenate(all_parts, axis=0)
+            layers = {i: frames_view(stacked[i]) for i in range(cfg.depth)}
+        else:
+            layers = {i: frames_view(kept_buf[j]) for j, i in enumerate(kept)}
+        return {"layers": layers, "attention_stats": stats}
+
+
+def _segments(depth: int, sparse: attn_lib.SparseConfig | None) -> list[tuple[int, int, bool]]:
+    """Maximal runs of consecutive global layers with the same dense/sparse mode."""
+    flags = [sparse is not None and sparse.layer_is_sparse(i) for i in range(depth)]
+    runs, start = [], 0
+    for i in range(1, depth + 1):
+        if i == depth or flags[i] != flags[start]:
+            runs.append((start, i, flags[start]))
+            start = i
+    return runs
+
+
+class CameraHead(nnx.Module):
+    """Iterative AdaLN-modulated trunk over the camera tokens; attention runs across frames."""
+
+    target_dim = 9
+
+    def __init__(self, cfg: CameraHeadConfig, dim: int, *, dtype: Any, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.dtype = dtype
+        block = BlockConfig(dim=dim, num_heads=cfg.num_heads, mlp_ratio=cfg.mlp_ratio, norm_eps=1e-5,
+                            layer_scale=cfg.init_values)
+        self.trunk = create_stack(lambda r: Block(block, dtype=dtype, rngs=r), cfg.trunk_depth, rngs)
+        self.token_norm = LayerNorm(dim, 1e-5, dtype=dtype)
+        self.trunk_norm = LayerNorm(dim, 1e-5, dtype=dtype)
+        self.empty_pose_tokens = nnx.Param(jnp.zeros((1, 1, self.target_dim), PARAM_DTYPE))
+        self.embed_pose = linear(self.target_dim, dim, dtype=dtype, rngs=rngs)
+        self.pose_modulation = linear(dim, 3 * dim, dtype=dtype, rngs=rngs)
+        self.adaln_norm = LayerNorm(dim, 1e-6, affine=False, dtype=dtype)
+        self.pose_branch = Mlp(dim, dim // 2, self.target_dim, dtype=dtype, rngs=rngs)
+
+    def __call__(self, camera_tokens: Array) -> Array:
+        """camera_tokens `[B, S, 2C]` -> activated pose encodings of every iteration `[iters, B, S, 9]`."""
+        tokens = self.token_norm(camera_tokens.astype(self.dtype))
+        empty = jnp.broadcast_to(self.empty_pose_tokens[...].astype(self.dtype), tokens.shape[:2] + (9,))
+        normed = self.adaln_norm(tokens)
+
+        def iteration(pred, first):
+            shift, scale, gate = jnp.split(self.pose_modulation(jax.nn.silu(
+                self.embed_pose(jnp.where(first, empty, pred)))), 3, axis=-1)
+            modulated = gate * (normed * (1 + scale) + shift) + tokens
+            trunk_out = _run_trunk(self.trunk, modulated)
+            pred = pred + self.pose_branch(self.trunk_norm(trunk_out))
+            return pred, activate_pose(pred)
+
+        first = np.arange(self.cfg.iterations) == 0
+        _, encodings = jax.lax.scan(iteration, jnp.zeros_like(empty), first)
+        return encodings
+
+
+def _run_trunk(stack: nnx.Module, x: Array) -> Array:
+    def step(block, h, _):
+        h, _ = block(h)
+        return h, None
+
+    return scan_stack(stack, x, step)[0]
+
+
+def activate_pose(enc: Array) -> Array:
+    """`absT_quaR_FoV` activations: translation and quaternion linear, FoV relu."""
+    return jnp.concatenate([enc[..., :7], jax.nn.relu(enc[..., 7:])], axis=-1)
+
+
+class VGGT(nnx.Module):
+    """VGGT: `model(images [B, S, H, W, 3]) -> dict` of cameras, depth and point maps."""
+
+    def __init__(self, cfg: VGGTConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        head_dtype = jnp.dtype(cfg.head_dtype)
+        dim_in = 2 * cfg.embed_dim
+        self.aggregator = Aggregator(cfg, rngs=rngs)
+        self.camera_head = (
+            CameraHead(cfg.camera, dim_in, dtype=head_dtype, rngs=rngs) if cfg.camera is not None else None
+        )
+        self.depth_head = (
+            DPTHead(cfg.depth_head, dim_in, cfg.patch_size, dtype=head_dtype, rngs=rngs)
+            if cfg.depth_head is not None
+            else None
+        )
+        self.point_head = (
+            DPTHead(cfg.point_head, dim_in, cfg.patch_size, dtype=head_dtype, rngs=rngs)
+            if cfg.point_head is not None
+            else None
+        )
+
+    def __call__(
+        self,
+        images: Array,
+        sparse: attn_lib.SparseConfig | None = None,
+        keep_all_layers: bool = False,
+    ) -> dict[str, Any]:
+        cfg = self.cfg
+        if images.ndim != 5 or images.shape[-1] != 3:
+            raise ValueError(f"images: expected [B, S, H, W, 3], got shape {tuple(images.shape)}")
+        b, s, h, w, _ = images.shape
+        if h % cfg.patch_size or w % cfg.patch_size:
+            raise ValueError(f"images: H and W must be multiples of {cfg.patch_size}, got {h}x{w}")
+        agg = self.aggregator(images, sparse, keep_all_layers)
+        layers = agg["layers"]
+        out: dict[str, Any] = {"attention_stats": agg["attention_stats"]}
+        if keep_all_layers:
+            out["aggregator_outputs"] = jnp.stack([layers[i] for i in range(cfg.depth)])
+        ps = cfg.num_special
+        if self.camera_head is not None:
+            encodings = self.camera_head(layers[cfg.depth - 1][:, :, 0])
+            out["pose_enc_list"] = encodings
+            out["pose_enc"] = encodings[-1]
+            out["extrinsic"], out["intrinsic"] = geometry.pose_encoding_to_extri_intri(encodings[-1], (h, w))
+        for name, head, conf_name in (
+            ("depth", self.depth_head, "depth_conf"),
+            ("world_points", self.point_head, "world_points_conf"),
+        ):
+            if head is None:
+                continue
+            feats = [layers[i][:, :, ps:].reshape((b * s, -1, layers[i].shape[-1])) for i in head.cfg.layers]
+            run = functools.partial(head, image_hw=(h, w))
+            pred, conf = chunked_map(lambda f, run=run: run(list(f)), tuple(feats), cfg.frames_chunk_size)
+            out[name] = pred.reshape((b, s) + pred.shape[1:])
+            out[conf_name] = conf.reshape((b, s) + conf.shape[1:])
+        return out

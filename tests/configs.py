@@ -1,0 +1,84 @@
+"""Build jaxsparse configs from a fixture set's `config.json` (upstream constructor arguments)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from jaxsparse.layers import DinoConfig
+from jaxsparse.models.dpt import DPTConfig
+from jaxsparse.models.vggt import CameraHeadConfig, VGGTConfig
+
+DINO_PRESETS = {  # upstream `patch_embed` names -> (embed_dim, depth, num_heads)
+    "dinov2_vits14_reg": (384, 12, 6),
+    "dinov2_vitb14_reg": (768, 12, 12),
+    "dinov2_vitl14_reg": (1024, 24, 16),
+    "dinov2_vitg2_reg": (1536, 40, 24),
+}
+
+
+def _constructors(config: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {c["attr"]: c["kwargs"] for c in config["constructors"]}
+
+
+def _dpt(kw: dict[str, Any]) -> DPTConfig:
+    return DPTConfig(
+        output_dim=kw.get("output_dim", 4),
+        activation=kw.get("activation", "inv_log"),
+        conf_activation=kw.get("conf_activation", "expp1"),
+        features=kw.get("features", 256),
+        out_channels=tuple(kw.get("out_channels", (256, 512, 1024, 1024))),
+        layers=tuple(kw.get("intermediate_layer_idx", (4, 11, 17, 23))),
+        pos_embed=kw.get("pos_embed", True),
+        feature_only=kw.get("feature_only", False),
+        down_ratio=kw.get("down_ratio", 1),
+    )
+
+
+def vggt_config(path: Path) -> VGGTConfig:
+    """VGGTConfig of the fixture set whose `config.json` is at `path`."""
+    config = json.loads(Path(path).read_text())
+    ctor = _constructors(config)
+    agg = ctor["aggregator"]
+    if "aggregator.patch_embed" in ctor:
+        pe = ctor["aggregator.patch_embed"]
+        dino = DinoConfig(
+            embed_dim=pe["embed_dim"],
+            depth=pe["depth"],
+            num_heads=pe["num_heads"],
+            mlp_ratio=pe.get("mlp_ratio", 4.0),
+            num_register_tokens=pe.get("num_register_tokens", 4),
+            patch_size=pe.get("patch_size", 14),
+            img_size=pe.get("img_size", 518),
+            init_values=pe.get("init_values", 1.0),
+        )
+    else:
+        dim, depth, heads = DINO_PRESETS[agg.get("patch_embed", "dinov2_vitl14_reg")]
+        dino = DinoConfig(embed_dim=dim, depth=depth, num_heads=heads, img_size=agg.get("img_size", 518))
+    cam = ctor.get("camera_head")
+    forward = config.get("forward", {})
+    return VGGTConfig(
+        embed_dim=agg["embed_dim"],
+        depth=agg["depth"],
+        num_heads=agg["num_heads"],
+        mlp_ratio=agg.get("mlp_ratio", 4.0),
+        num_register_tokens=agg.get("num_register_tokens", 4),
+        qk_norm=agg.get("qk_norm", True),
+        rope_freq=agg.get("rope_freq", 100),
+        init_values=agg.get("init_values", 0.01),
+        patch_size=agg.get("patch_size", 14),
+        dino=dino,
+        camera=None
+        if cam is None
+        else CameraHeadConfig(
+            trunk_depth=cam.get("trunk_depth", 4),
+            num_heads=cam.get("num_heads", 16),
+            mlp_ratio=cam.get("mlp_ratio", 4),
+            init_values=cam.get("init_values", 0.01),
+            iterations=forward.get("camera_head_num_iterations", 4),
+        ),
+        depth_head=_dpt(ctor["depth_head"]) if "depth_head" in ctor else None,
+        point_head=_dpt(ctor["point_head"]) if "point_head" in ctor else None,
+        frames_chunk_size=forward.get("dpt_frames_chunk_size", 8),
+    )

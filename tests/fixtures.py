@@ -1,0 +1,46 @@
+"""Locating the golden fixtures in `../shared/fixtures` (or `$JAXSPARSE_FIXTURES`).
+
+Tests read fixtures by their layout; a missing fixture skips the test with a reason, except under
+`CI=true`, where it fails.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def fixtures_root() -> Path:
+    env = os.environ.get("JAXSPARSE_FIXTURES")
+    return Path(env) if env else REPO_ROOT.parent / "shared" / "fixtures"
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").lower() == "true"
+
+
+def require(relpath: str) -> Path:
+    """Path of a fixture file or folder; skip (fail under CI=true) when it is absent."""
+    path = fixtures_root() / relpath
+    if not path.exists():
+        message = f"fixture {relpath!r} not found under {fixtures_root()} (set JAXSPARSE_FIXTURES)"
+        if in_ci():
+            pytest.fail(message)
+        pytest.skip(message)
+    return path
+
+
+def fixture_sets(model: str) -> list[Path]:
+    """Every fixture set of a model: subfolders of `<root>/<model>` holding model.safetensors + io.npz."""
+    base = fixtures_root() / model
+    sets = sorted(p for p in base.glob("*") if (p / "model.safetensors").exists() and (p / "io.npz").exists())
+    if not sets:
+        message = f"no {model} fixture sets under {base} (set JAXSPARSE_FIXTURES)"
+        if in_ci():
+            pytest.fail(message)
+        pytest.skip(message)
+    return sets
