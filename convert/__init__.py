@@ -7,7 +7,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from jaxsparse import models
 from jaxsparse.convert.core import (
     ConversionError,
     ConversionReport,
@@ -19,6 +18,8 @@ from jaxsparse.convert.core import (
     read_params,
     write_params,
 )
+
+from jaxsparse import models
 
 __all__ = [
     "ConversionError",

@@ -139,11 +139,13 @@ def convert_source(
     source: TensorSource,
     rule: Rule,
     progress=sys.stderr,
+    dry_run: bool = False,
 ) -> tuple[dict[str, np.ndarray], ConversionReport]:
     """Map every tensor of `source` onto the parameters of `model_name(cfg)`.
 
     Returns the flat parameter dict (dotted path -> float32 array) and the report; raises
-    `ConversionError` naming unknown keys, unfilled parameters and shape mismatches.
+    `ConversionError` naming unknown keys, unfilled parameters and shape mismatches. With
+    `dry_run`, only names and shapes are checked and no parameter memory is allocated.
     """
     expected = models.flat_shapes(models.abstract_model(model_name, cfg))
     arrays: dict[str, np.ndarray] = {}
@@ -168,8 +170,9 @@ def convert_source(
         if tuple(tensor.shape) != item_shape:
             bad_shape.append(f"{key}: expected {item_shape} for {target.path}, got {tuple(tensor.shape)}")
             continue
-        if target.path not in arrays:
-            arrays[target.path] = np.empty(shape, np.float32)
+        if target.path not in filled:
+            if not dry_run:
+                arrays[target.path] = np.empty(shape, np.float32)
             filled[target.path] = np.zeros(shape[0] if stacked else 1, bool)
         slot = target.layer if stacked else 0
         if stacked and not 0 <= slot < shape[0]:
@@ -178,7 +181,9 @@ def convert_source(
         if filled[target.path][slot]:
             duplicate.append(key)
             continue
-        if stacked:
+        if dry_run:
+            pass
+        elif stacked:
             arrays[target.path][slot] = tensor
         else:
             arrays[target.path][...] = tensor

@@ -6,21 +6,31 @@ import re
 
 from jaxsparse.convert.core import Skip, Target
 
-_STACKS = re.compile(r"^(aggregator\.(?:frame_blocks|global_blocks|patch_embed\.blocks)|camera_head\.trunk)\.(\d+)\.(.+)$")
+_STACKS = re.compile(
+    r"^(aggregator\.(?:frame_blocks|global_blocks|patch_embed\.blocks)|camera_head\.trunk"
+    r"|track_head\.tracker\.updateformer\.(?:time_blocks|space_virtual_blocks|space_point2virtual_blocks"
+    r"|space_virtual2point_blocks))\.(\d+)\.(.+)$"
+)
+_DPT = r"(depth_head|point_head|track_head\.feature_extractor)"
 _RENAMES = [
     (re.compile(r"^camera_head\.poseLN_modulation\.1\."), "camera_head.pose_modulation."),
-    (re.compile(r"^(depth_head|point_head)\.resize_layers\.0\."), r"\1.upsample4."),
-    (re.compile(r"^(depth_head|point_head)\.resize_layers\.1\."), r"\1.upsample2."),
-    (re.compile(r"^(depth_head|point_head)\.resize_layers\.3\."), r"\1.downsample2."),
-    (re.compile(r"^(depth_head|point_head)\.scratch\.layer(\d)_rn\."), lambda m: f"{m[1]}.layer_rn.{int(m[2]) - 1}."),
+    (re.compile(rf"^{_DPT}\.resize_layers\.0\."), r"\1.upsample4."),
+    (re.compile(rf"^{_DPT}\.resize_layers\.1\."), r"\1.upsample2."),
+    (re.compile(rf"^{_DPT}\.resize_layers\.3\."), r"\1.downsample2."),
+    (re.compile(rf"^{_DPT}\.scratch\.layer(\d)_rn\."), lambda m: f"{m[1]}.layer_rn.{int(m[2]) - 1}."),
     (
-        re.compile(r"^(depth_head|point_head)\.scratch\.refinenet(\d)\.resConfUnit(\d)\."),
+        re.compile(rf"^{_DPT}\.scratch\.refinenet(\d)\.resConfUnit(\d)\."),
         lambda m: f"{m[1]}.refinenets.{int(m[2]) - 1}.res_unit{m[3]}.",
     ),
-    (re.compile(r"^(depth_head|point_head)\.scratch\.refinenet(\d)\."), lambda m: f"{m[1]}.refinenets.{int(m[2]) - 1}."),
-    (re.compile(r"^(depth_head|point_head)\.scratch\.output_conv1\."), r"\1.output_conv1."),
-    (re.compile(r"^(depth_head|point_head)\.scratch\.output_conv2\.0\."), r"\1.output_conv2a."),
-    (re.compile(r"^(depth_head|point_head)\.scratch\.output_conv2\.2\."), r"\1.output_conv2b."),
+    (re.compile(rf"^{_DPT}\.scratch\.refinenet(\d)\."), lambda m: f"{m[1]}.refinenets.{int(m[2]) - 1}."),
+    (re.compile(rf"^{_DPT}\.scratch\.output_conv1\."), r"\1.output_conv1."),
+    (re.compile(rf"^{_DPT}\.scratch\.output_conv2\.0\."), r"\1.output_conv2a."),
+    (re.compile(rf"^{_DPT}\.scratch\.output_conv2\.2\."), r"\1.output_conv2b."),
+    # upstream spells it "virual_tracks"
+    (re.compile(r"^(track_head\.tracker\.updateformer)\.virual_tracks$"), r"\1.virtual_tracks"),
+    (re.compile(r"\.(attn|cross_attn)\.in_proj_weight$"), r".\1.in_proj.kernel"),
+    (re.compile(r"\.(attn|cross_attn)\.in_proj_bias$"), r".\1.in_proj.bias"),
+    (re.compile(r"^(track_head\.tracker\.(?:ffeat_updater|vis_predictor|conf_predictor))\.0\."), r"\1."),
 ]
 _BUFFERS = {"aggregator._resnet_mean", "aggregator._resnet_std"}
 

@@ -37,10 +37,22 @@ def require(relpath: str) -> Path:
 def fixture_sets(model: str) -> list[Path]:
     """Every fixture set of a model: subfolders of `<root>/<model>` holding model.safetensors + io.npz."""
     base = fixtures_root() / model
-    sets = sorted(p for p in base.glob("*") if (p / "model.safetensors").exists() and (p / "io.npz").exists())
+    return sorted(p for p in base.glob("*") if (p / "model.safetensors").exists() and (p / "io.npz").exists())
+
+
+MISSING = "missing"
+
+
+def fixture_params(model: str) -> list:
+    """pytest params, one per fixture set of `model` (id = set name); with none present, one
+    `MISSING` param that `resolve_set` turns into a skip (a failure under CI=true)."""
+    sets = fixture_sets(model)
     if not sets:
-        message = f"no {model} fixture sets under {base} (set JAXSPARSE_FIXTURES)"
-        if in_ci():
-            pytest.fail(message)
-        pytest.skip(message)
-    return sets
+        return [pytest.param(f"{model}/{MISSING}", id=MISSING)]
+    return [pytest.param(p, id=p.name) for p in sets]
+
+
+def resolve_set(param) -> Path:
+    if isinstance(param, str):
+        require(param)  # skips or fails
+    return Path(param)

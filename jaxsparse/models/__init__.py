@@ -61,15 +61,35 @@ def abstract_model(name: str, cfg: Any) -> nnx.Module:
 
 
 def init_random(name: str, cfg: Any, seed: int = 0) -> nnx.Module:
-    """Randomly initialized model; the initializer is jit-compiled (fast even for 1B params)."""
-    model_type = spec(name).model_type()
-    graphdef, _ = nnx.split(abstract_model(name, cfg))
+    """Randomly initialized model for benchmarks and smoke tests (not the training init).
 
-    @jax.jit
-    def init():
-        return nnx.split(model_type(cfg, rngs=nnx.Rngs(seed)))[1]
+    Parameters are drawn on the host per leaf, by role: kernels N(0, 1/fan_in), biases 0, norm
+    scales 1, LayerScale gammas and special tokens at their usual small values. This avoids tracing
+    and compiling the constructor, which takes minutes for the 1B models.
+    """
+    rng = np.random.default_rng(seed)
+    flat = {}
+    for key, shape in flat_shapes(abstract_model(name, cfg)).items():
+        flat[key] = _random_leaf(key, tuple(shape.shape), rng)
+    adjust = getattr(spec(name).load(), "adjust_random_init", None)
+    if adjust is not None:
+        flat = adjust(flat)
+    return model_from_flat(name, cfg, flat)
 
-    return nnx.merge(graphdef, init())
+
+def _random_leaf(key: str, shape: tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    leaf = key.rsplit(".", 1)[-1]
+    if leaf == "scale":
+        return np.ones(shape, np.float32)
+    if leaf == "bias":
+        return np.zeros(shape, np.float32)
+    if leaf == "gamma":
+        return np.full(shape, 0.1, np.float32)
+    if leaf == "kernel":
+        per_layer = shape[1:] if len(shape) in (3, 5) else shape  # stacked Linear / Conv kernels
+        fan_in = int(np.prod(per_layer[:-1]))
+        return (rng.standard_normal(shape, np.float32) / np.sqrt(fan_in)).astype(np.float32)
+    return (rng.standard_normal(shape, np.float32) * 0.02).astype(np.float32)
 
 
 def _key(path: tuple) -> str:

@@ -179,8 +179,8 @@ class DPTHead(nnx.Module):
             self.output_conv2a = conv(f // 2, 32, 3, dtype=dtype, rngs=rngs)
             self.output_conv2b = conv(32, cfg.output_dim, 1, dtype=dtype, rngs=rngs)
 
-    def features(self, tokens: list[Array], image_hw: tuple[int, int]) -> Array:
-        """tokens: 4 x `[N, h*w, 2C]` patch tokens -> fused map `[N, H/down, W/down, F']`."""
+    def fuse(self, tokens: list[Array], image_hw: tuple[int, int]) -> Array:
+        """tokens: 4 x `[N, h*w, 2C]` patch tokens -> fused map `[N, 8h, 8w, F']` (after output_conv1)."""
         height, width = image_hw
         gh, gw = height // self.patch_size, width // self.patch_size
         aspect = width / height
@@ -198,11 +198,17 @@ class DPTHead(nnx.Module):
         out = r3(out, l3, size=l2.shape[1:3])
         out = r2(out, l2, size=l1.shape[1:3])
         out = r1(out, l1)
-        out = self.output_conv1(out)
+        return self.output_conv1(out)
+
+    def features(self, tokens: list[Array], image_hw: tuple[int, int]) -> Array:
+        """tokens: 4 x `[N, h*w, 2C]` -> map `[N, H/down, W/down, F']` at the output resolution."""
+        height, width = image_hw
+        gh, gw = height // self.patch_size, width // self.patch_size
+        out = self.fuse(tokens, image_hw)
         size = (int(gh * self.patch_size / self.cfg.down_ratio), int(gw * self.patch_size / self.cfg.down_ratio))
         out = resize_bilinear_align_corners(out, size)
         if self.cfg.pos_embed:
-            out = out + jnp.asarray(uv_embedding(size[0], size[1], out.shape[-1], aspect), out.dtype)
+            out = out + jnp.asarray(uv_embedding(size[0], size[1], out.shape[-1], width / height), out.dtype)
         return out
 
     def __call__(self, tokens: list[Array], image_hw: tuple[int, int]) -> Any:

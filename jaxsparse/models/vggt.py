@@ -35,6 +35,7 @@ from jaxsparse.layers import (
     scan_stack,
 )
 from jaxsparse.models.dpt import DPTConfig, DPTHead
+from jaxsparse.models.track import TrackHead, TrackHeadConfig, validate_query_points
 
 Array = jax.Array
 
@@ -65,6 +66,7 @@ class VGGTConfig:
     camera: CameraHeadConfig | None = CameraHeadConfig()
     depth_head: DPTConfig | None = DPTConfig(output_dim=2, activation="exp")
     point_head: DPTConfig | None = DPTConfig(output_dim=4, activation="inv_log")
+    track_head: TrackHeadConfig | None = TrackHeadConfig()
     dtype: str = "float32"  # compute dtype of the aggregator
     head_dtype: str = "float32"  # upstream runs the heads in float32 even under autocast
     frames_chunk_size: int = 8
@@ -90,6 +92,8 @@ class VGGTConfig:
         for head in (self.depth_head, self.point_head):
             if head is not None:
                 keep.update(head.layers)
+        if self.track_head is not None:
+            keep.update(self.track_head.feature_extractor.layers)
         return tuple(sorted(keep))
 
     def to_dict(self) -> dict[str, Any]:
@@ -106,6 +110,9 @@ class VGGTConfig:
                     value["out_channels"] = tuple(value["out_channels"])
                     value["layers"] = tuple(value["layers"])
                 data[key] = sub(**value)
+        # configs saved before the track head existed have no track parameters
+        track = data.get("track_head")
+        data["track_head"] = TrackHeadConfig.from_dict(track) if track is not None else None
         return cls(**data)
 
 
@@ -121,6 +128,11 @@ def small_config() -> VGGTConfig:
                              layers=(1, 3, 4, 5)),
         point_head=DPTConfig(output_dim=4, activation="inv_log", features=64, out_channels=(32, 64, 128, 128),
                              layers=(1, 3, 4, 5)),
+        track_head=TrackHeadConfig(
+            feature_extractor=DPTConfig(features=32, out_channels=(32, 64, 128, 128), layers=(1, 3, 4, 5),
+                                        feature_only=True, down_ratio=2, pos_embed=False),
+            corr_levels=4, corr_radius=3, hidden_size=64, depth=2,
+        ),
     )
 
 
@@ -304,19 +316,32 @@ class VGGT(nnx.Module):
             if cfg.point_head is not None
             else None
         )
+        self.track_head = (
+            TrackHead(cfg.track_head, dim_in, cfg.patch_size, dtype=head_dtype, rngs=rngs)
+            if cfg.track_head is not None
+            else None
+        )
 
     def __call__(
         self,
         images: Array,
         sparse: attn_lib.SparseConfig | None = None,
         keep_all_layers: bool = False,
+        query_points: Array | None = None,
     ) -> dict[str, Any]:
+        """With `query_points` `[B, N, 2]` ((x, y) pixels of frame 0) the same aggregator pass also
+        feeds the track head: adds `track` `[B, S, N, 2]`, `track_list` `[iters, B, S, N, 2]`, `vis`,
+        `conf` `[B, S, N]` (and `track_feature_maps` `[B, S, H/2, W/2, C]` with `keep_all_layers`)."""
         cfg = self.cfg
         if images.ndim != 5 or images.shape[-1] != 3:
             raise ValueError(f"images: expected [B, S, H, W, 3], got shape {tuple(images.shape)}")
         b, s, h, w, _ = images.shape
         if h % cfg.patch_size or w % cfg.patch_size:
             raise ValueError(f"images: H and W must be multiples of {cfg.patch_size}, got {h}x{w}")
+        if query_points is not None:
+            if self.track_head is None:
+                raise ValueError("query_points: this model has no track head (config track_head=None)")
+            validate_query_points(query_points, (h, w), batch=b)
         agg = self.aggregator(images, sparse, keep_all_layers)
         layers = agg["layers"]
         out: dict[str, Any] = {"attention_stats": agg["attention_stats"]}
@@ -339,4 +364,39 @@ class VGGT(nnx.Module):
             pred, conf = chunked_map(lambda f, run=run: run(list(f)), tuple(feats), cfg.frames_chunk_size)
             out[name] = pred.reshape((b, s) + pred.shape[1:])
             out[conf_name] = conf.reshape((b, s) + conf.shape[1:])
+        if query_points is not None:
+            feats = [layers[i][:, :, ps:] for i in self.track_head.cfg.feature_extractor.layers]
+            out.update(self.track_head(feats, (h, w), query_points, cfg.frames_chunk_size, keep_all_layers))
         return out
+
+
+def standard_outputs(outputs: dict[str, Any], image_hw: tuple[int, int]) -> dict[str, Array]:
+    """Model-independent reconstruction fields (batch-first) from VGGT's outputs: point-head
+    points, depth and its unprojection with the predicted cameras, confidences, cameras."""
+    depth = outputs["depth"][..., 0]
+    return {
+        "world_points": outputs["world_points"],
+        "world_points_conf": outputs["world_points_conf"],
+        "depth": depth,
+        "depth_conf": outputs["depth_conf"],
+        "depth_points": geometry.depth_to_world_points(depth, outputs["extrinsic"], outputs["intrinsic"]),
+        "extrinsic": outputs["extrinsic"],
+        "intrinsic": outputs["intrinsic"],
+        "extras": {"pose_enc": outputs["pose_enc"]},
+    }
+
+
+def adjust_random_init(flat: dict[str, Any]) -> dict[str, Any]:
+    """Keep a randomly initialized VGGT's outputs in a usable range (smoke tests, demos): small
+    final layers, and a camera bias giving a field of view of about 1 rad instead of a relu-clipped
+    (infinite-focal) one."""
+    for key in list(flat):
+        if key.endswith(("pose_branch.fc2.kernel", "output_conv2b.kernel")):
+            flat[key] = flat[key] * 0.05
+    bias = "camera_head.pose_branch.fc2.bias"
+    if bias in flat:
+        flat[bias] = flat[bias].copy()
+        flat[bias][2] = 2.0  # tz: cameras in front of the scene
+        flat[bias][6] = 1.0  # qw: identity rotation
+        flat[bias][7:] = 1.0  # fov_h, fov_w in radians
+    return flat

@@ -1,0 +1,264 @@
+"""Public API: `load_model` and `reconstruct` (images -> cameras, depth and points)."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import time
+from pathlib import Path
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+from flax import nnx
+
+from jaxsparse import images as images_lib
+from jaxsparse import models
+from jaxsparse.attention import SparseConfig
+
+CHECKPOINT_HELP = {
+    "vggt": (
+        "download model.pt (or model.safetensors) of facebook/VGGT-1B from the Hugging Face hub, then run "
+        "`jaxsparse convert --model vggt --input model.pt --output checkpoints/vggt-1b` and pass "
+        "--checkpoint checkpoints/vggt-1b (or use --random-init for a smoke test)"
+    ),
+    "pi3": (
+        "download model.safetensors of yyfz233/Pi3 from the Hugging Face hub, then run "
+        "`jaxsparse convert --model pi3 --input model.safetensors --output checkpoints/pi3` and pass "
+        "--checkpoint checkpoints/pi3 (or use --random-init for a smoke test)"
+    ),
+}
+
+
+def model_name_of(model: nnx.Module) -> str:
+    for name, spec in models.MODELS.items():
+        try:
+            if isinstance(model, spec.model_type()):
+                return name
+        except (ImportError, AttributeError):
+            continue
+    raise TypeError(f"model: expected a jaxsparse model from load_model, got {type(model).__name__}")
+
+
+def load_model(
+    checkpoint: str | os.PathLike | None = None,
+    *,
+    model: str | None = None,
+    preset: str | None = None,
+    seed: int = 0,
+    dtype: str | None = None,
+) -> nnx.Module:
+    """The ready Flax NNX model.
+
+    checkpoint: a folder written by `jaxsparse convert`; or None with `preset` (e.g. "small",
+    "vggt-1b", "pi3") for randomly initialized weights (benchmarks and smoke tests only).
+    model: the expected architecture ("vggt" / "pi3"); a checkpoint of another model is an error.
+    dtype: compute dtype override ("float32", "bfloat16", "float64"); parameters stay float32.
+    """
+    from jaxsparse.convert import ConversionError, load_converted
+
+    if checkpoint is None:
+        if preset is None:
+            name = model or "vggt"
+            raise ValueError(f"checkpoint: none given for {name}; {CHECKPOINT_HELP.get(name, '')}")
+        name = model or "vggt"
+        cfg = models.spec(name).preset(preset)
+        if dtype is not None:
+            cfg = dataclasses.replace(cfg, dtype=dtype)
+        return models.init_random(name, cfg, seed)
+    path = Path(checkpoint)
+    if not path.exists():
+        name = model or "vggt"
+        raise FileNotFoundError(f"checkpoint: {str(path)!r} does not exist; {CHECKPOINT_HELP.get(name, '')}")
+    try:
+        name, cfg, flat = load_converted(path, expect_model=model)
+    except ConversionError as exc:
+        raise ValueError(str(exc)) from exc
+    if dtype is not None:
+        cfg = dataclasses.replace(cfg, dtype=dtype)
+    return models.model_from_flat(name, cfg, flat)
+
+
+@functools.lru_cache(maxsize=32)
+def _jitted_forward(graphdef: nnx.GraphDef, sparse: SparseConfig | None, keep_all_layers: bool = False):
+    def forward(state, images):
+        return nnx.merge(graphdef, state)(images, sparse=sparse, keep_all_layers=keep_all_layers)
+
+    return jax.jit(forward)
+
+
+_COMPILED: dict[tuple, Any] = {}
+
+
+def compiled_forward(model: nnx.Module, images: Any, sparse: SparseConfig | None = None):
+    """(compiled forward, whether it was compiled now) for this model structure, sparsity policy
+    and input shape; kept in a process-wide cache so repeated calls never recompile."""
+    graphdef, state = nnx.split(model)
+    key = (graphdef, sparse, tuple(images.shape), str(images.dtype))
+    if key in _COMPILED:
+        return _COMPILED[key], False
+    compiled = _jitted_forward(graphdef, sparse).lower(state, images).compile()
+    if len(_COMPILED) >= 32:
+        _COMPILED.pop(next(iter(_COMPILED)))
+    _COMPILED[key] = compiled
+    return compiled, True
+
+
+def run_model(model: nnx.Module, images: Any, sparse: SparseConfig | None = None) -> dict[str, Any]:
+    """Compiled forward of a model on `images [B, S, H, W, 3]` in [0, 1] (cached compilation)."""
+    compiled, _ = compiled_forward(model, images, sparse)
+    return compiled(nnx.split(model)[1], images)
+
+
+@dataclasses.dataclass
+class Reconstruction:
+    """One reconstructed scene (host NumPy arrays; S frames of the preprocessed H x W images).
+
+    world_points, world_points_conf: `[S, H, W, 3]`, `[S, H, W]` from the point head (VGGT) or the
+        global point map (pi3; confidence = sigmoid of its logits, raw logits in `extras`).
+    depth, depth_conf: `[S, H, W]`; depth_points: `[S, H, W, 3]` = depth unprojected with the
+        predicted cameras.
+    extrinsic: `[S, 3, 4]` OpenCV world-to-camera; intrinsic: `[S, 3, 3]` for the preprocessed images
+        (`original_intrinsic()` maps them to the original image resolutions).
+    images: the preprocessed images `[S, H, W, 3]` in [0, 1]; preprocessing: how they were made.
+    attention_stats: per global layer, `block_sparsity` and `skipped_fraction` arrays `[L]`.
+    """
+
+    model: str
+    world_points: np.ndarray
+    world_points_conf: np.ndarray
+    depth: np.ndarray
+    depth_conf: np.ndarray
+    depth_points: np.ndarray
+    extrinsic: np.ndarray
+    intrinsic: np.ndarray
+    images: np.ndarray
+    preprocessing: images_lib.Preprocessed
+    attention_stats: dict[str, np.ndarray]
+    sparsity: float
+    cdf_threshold: float | None
+    extras: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    seconds: float | None = None
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def mean_block_sparsity(self) -> float:
+        return float(np.mean(self.attention_stats["block_sparsity"]))
+
+    @property
+    def mean_skipped_fraction(self) -> float:
+        return float(np.mean(self.attention_stats["skipped_fraction"]))
+
+    def original_intrinsic(self) -> np.ndarray:
+        """Intrinsics `[S, 3, 3]` in pixels of each original (un-preprocessed) image."""
+        return self.preprocessing.to_original_intrinsics(self.intrinsic)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every array of the reconstruction by name (what `save_npz` writes)."""
+        out = {
+            name: getattr(self, name)
+            for name in ("world_points", "world_points_conf", "depth", "depth_conf", "depth_points",
+                         "extrinsic", "intrinsic", "images")
+        }
+        out["original_intrinsic"] = self.original_intrinsic()
+        out["original_sizes"] = self.preprocessing.original_sizes
+        out["preprocess_transforms"] = self.preprocessing.transforms
+        out["image_names"] = np.asarray(self.preprocessing.names)
+        for key, value in self.attention_stats.items():
+            out[f"attention_{key}"] = value
+        for key, value in self.extras.items():
+            out[key] = value
+        return out
+
+
+def _resolve_model(model: str | nnx.Module, checkpoint: str | os.PathLike | nnx.Module | None) -> nnx.Module:
+    if isinstance(checkpoint, nnx.Module):
+        return checkpoint
+    if isinstance(model, nnx.Module):
+        return model
+    if model not in models.MODELS:
+        raise ValueError(f"model: expected one of {sorted(models.MODELS)} or a model from load_model, got {model!r}")
+    if checkpoint is None:
+        raise ValueError(f"checkpoint: none given for {model}; {CHECKPOINT_HELP[model]}")
+    return load_model(checkpoint, model=model)
+
+
+def reconstruct(
+    images: Any,
+    sparsity: float = 0.5,
+    cdf_threshold: float | None = None,
+    model: str | nnx.Module = "vggt",
+    checkpoint: str | os.PathLike | nnx.Module | None = None,
+    backend: str = "auto",
+    preprocess: str | None = None,
+    sparse_layers: tuple[int, ...] | None = None,
+    progress: Callable[[str, float], None] | None = None,
+) -> Reconstruction:
+    """Reconstruct cameras, depth and points of one scene with block-sparse global attention.
+
+    images: a directory, a list of image paths, or an array `[S, H, W, 3]` (uint8, or float in
+        [0, 1]); grayscale and RGBA are converted to RGB (alpha composited onto white).
+    sparsity: rho, the fraction of patch key blocks each query block skips. The default 0.5 lies in
+        the paper's near-lossless range (about 50% sparsity matched dense accuracy on its
+        benchmarks); 0 with no `cdf_threshold` runs the dense model.
+    cdf_threshold: tau; keep also the largest prefix of score-sorted blocks with mass <= tau.
+    model: "vggt" / "pi3", or a model object from `load_model` (then no reload, no recompile).
+    checkpoint: a folder from `jaxsparse convert` (or a model object).
+    backend: sparse kernel, "auto" (pallas on GPU, gather on CPU) | "gather" | "masked" | "pallas".
+    preprocess: None = the model's upstream default ("crop" for VGGT, π³'s "resize"); VGGT also
+        "pad"; "none" for arrays already at multiples of 14.
+    sparse_layers: indices of the global layers made sparse (None = all, as the paper).
+    progress: called as `progress(stage, seconds)` after "preprocess", "compile" and "run".
+    """
+    report = progress or (lambda stage, seconds: None)
+    clock = time.perf_counter()
+    sparse = None
+    if not (sparsity == 0 and cdf_threshold is None):
+        sparse = SparseConfig(sparsity=sparsity, cdf_threshold=cdf_threshold, backend=backend, layers=sparse_layers)
+    else:
+        SparseConfig(sparsity=sparsity, cdf_threshold=cdf_threshold, backend=backend)  # validates backend
+    module = _resolve_model(model, checkpoint)
+    name = model_name_of(module)
+    prepared = images_lib.preprocess(images, name, preprocess)
+    report("preprocess", time.perf_counter() - clock)
+    patch = module.cfg.patch_size
+    height, width = prepared.image_size_hw
+    if height % patch or width % patch:
+        raise ValueError(f"images: preprocessed size {height}x{width} is not a multiple of {patch}")
+    batch = jax.numpy.asarray(prepared.images[None])
+    clock = time.perf_counter()
+    compiled, fresh = compiled_forward(module, batch, sparse)
+    report("compile" if fresh else "compile (cached)", time.perf_counter() - clock)
+    clock = time.perf_counter()
+    outputs = compiled(nnx.split(module)[1], batch)
+    fields = jax.device_get(_standard_outputs(name, outputs, (height, width)))
+    seconds = time.perf_counter() - clock
+    report("run", seconds)
+    stats = {k: np.asarray(v) for k, v in jax.device_get(outputs["attention_stats"]).items()}
+    first = {k: np.asarray(v)[0] for k, v in fields.items() if k != "extras"}
+    extras = {k: np.asarray(v)[0] for k, v in fields.get("extras", {}).items()}
+    return Reconstruction(
+        model=name,
+        images=prepared.images,
+        preprocessing=prepared,
+        attention_stats=stats,
+        sparsity=float(sparsity),
+        cdf_threshold=cdf_threshold,
+        extras=extras,
+        seconds=seconds,
+        **first,
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _standard_outputs_fn(name: str):
+    return jax.jit(models.spec(name).load().standard_outputs, static_argnums=1)
+
+
+def _standard_outputs(name: str, outputs: dict[str, Any], image_hw: tuple[int, int]) -> dict[str, Any]:
+    return _standard_outputs_fn(name)(outputs, image_hw)

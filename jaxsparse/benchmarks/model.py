@@ -1,0 +1,167 @@
+"""`jaxsparse bench model`: end-to-end forward time, compile time and memory per sparsity.
+
+All runs happen in one process on the same machine, so the `speedup` ratios compare like with
+like. Records are JSON-ready dicts (one per sparsity value and measured part).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from jaxsparse import models
+from jaxsparse.attention import SparseConfig
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", default="vggt", choices=sorted(models.MODELS))
+    parser.add_argument("--checkpoint", help="converted checkpoint folder (default: --random-init)")
+    parser.add_argument("--random-init", action="store_true", help="random weights (timing only)")
+    parser.add_argument("--preset", help="architecture for --random-init (default: the full model)")
+    parser.add_argument("--frames", type=int, default=4)
+    parser.add_argument("--height", type=int, default=392)
+    parser.add_argument("--width", type=int, default=518)
+    parser.add_argument("--sparsity", default="0", help="comma list of rho values, 0 = dense path")
+    parser.add_argument("--cdf-threshold", type=float, default=None)
+    parser.add_argument("--backend", default="auto")
+    parser.add_argument("--dtype", default=None, help="compute dtype (default: the config's, float32)")
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--part", default="full", choices=("full", "aggregator", "both"),
+                        help="time the whole forward, the encoder+aggregator alone, or both")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def flop_layout(name: str, cfg: Any) -> tuple[int, int, int]:
+    """(frame-wise blocks incl. encoder, global blocks, width) for the paper's FLOP model."""
+    if name == "vggt":
+        return cfg.dino.depth + cfg.depth, cfg.depth, cfg.embed_dim
+    if name == "pi3":
+        return cfg.encoder.depth + cfg.decoder_depth // 2, cfg.decoder_depth // 2, cfg.embed_dim
+    raise ValueError(f"model: no FLOP layout for {name!r}")
+
+
+def theoretical_speedup(frames: int, tokens_per_frame: int, rho: float, layout: tuple[int, int, int]) -> float:
+    """Paper appendix: matmul FLOPs of encoder + aggregator blocks, dense over sparse."""
+    frame_blocks, global_blocks, d = layout
+
+    def block(t: int, sparsity: float) -> float:
+        return 8 * t * d * d + 4 * t * d * d + (1 - sparsity) * 2 * t * t * d
+
+    def total(sparsity: float) -> float:
+        return frame_blocks * frames * block(tokens_per_frame, 0.0) + global_blocks * block(
+            frames * tokens_per_frame, sparsity
+        )
+
+    return total(0.0) / total(rho)
+
+
+def _sparse_config(rho: float, tau: float | None, backend: str) -> SparseConfig | None:
+    if rho == 0.0 and tau is None:
+        return None  # the dense path, never the sparse machinery at 100%
+    return SparseConfig(sparsity=rho, cdf_threshold=tau, backend=backend)
+
+
+def _peak_bytes(compiled) -> int | None:
+    analysis = compiled.memory_analysis()
+    if analysis is None:
+        return None
+    return int(analysis.temp_size_in_bytes + analysis.argument_size_in_bytes + analysis.output_size_in_bytes)
+
+
+def _time(fn, args, repeats: int) -> tuple[float, Any]:
+    out = None
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - start)
+    return statistics.median(times), out
+
+
+def run(args: argparse.Namespace) -> list[dict[str, Any]]:
+    from jaxsparse.api import load_model
+
+    if args.checkpoint is None and not args.random_init:
+        raise ValueError("bench model: pass --checkpoint DIR or --random-init")
+    name = args.model
+    if args.checkpoint:
+        model = load_model(args.checkpoint, model=name, dtype=args.dtype)
+    else:
+        preset = args.preset or next(iter(models.spec(name).presets))
+        model = load_model(None, model=name, preset=preset, seed=args.seed, dtype=args.dtype)
+    cfg = model.cfg
+    patch = cfg.patch_size
+    if args.height % patch or args.width % patch:
+        raise ValueError(f"--height/--width: expected multiples of {patch}, got {args.height}x{args.width}")
+    rhos = [float(r) for r in args.sparsity.split(",") if r.strip()]
+    images = jax.random.uniform(jax.random.key(args.seed), (1, args.frames, args.height, args.width, 3), jnp.float32)
+    tokens_per_frame = (args.height // patch) * (args.width // patch)
+    graphdef, state = nnx.split(model)
+    parts = ("full", "aggregator") if args.part == "both" else (args.part,)
+    records: list[dict[str, Any]] = []
+    dense_seconds: dict[str, float] = {}
+    for part in parts:
+        for rho in rhos:
+            sparse = _sparse_config(rho, args.cdf_threshold, args.backend)
+
+            def forward(st, x, sparse=sparse, part=part):
+                m = nnx.merge(graphdef, st)
+                if part == "aggregator":
+                    return {"attention_stats": m.aggregator(x, sparse)["attention_stats"]} if name == "vggt" \
+                        else m.aggregate(x, sparse)
+                return m(x, sparse=sparse)
+
+            start = time.perf_counter()
+            compiled = jax.jit(forward).lower(state, images).compile()
+            compile_seconds = time.perf_counter() - start
+            seconds, out = _time(compiled, (state, images), args.repeats)
+            stats = jax.device_get(out["attention_stats"])
+            block_sparsity = float(np.mean(stats["block_sparsity"]))
+            record = {
+                "model": name,
+                "part": part,
+                "preset": getattr(args, "preset", None) or ("checkpoint" if args.checkpoint else "default"),
+                "dtype": cfg.dtype,
+                "frames": args.frames,
+                "height": args.height,
+                "width": args.width,
+                "tokens": args.frames * (tokens_per_frame + cfg.num_special),
+                "sparsity": rho,
+                "cdf_threshold": args.cdf_threshold,
+                "backend": "dense" if sparse is None else args.backend,
+                "seconds": seconds,
+                "compile_seconds": compile_seconds,
+                "peak_bytes": _peak_bytes(compiled),
+                "block_sparsity": block_sparsity,
+                "skipped_fraction": float(np.mean(stats["skipped_fraction"])),
+                "theoretical_speedup": theoretical_speedup(
+                    args.frames, tokens_per_frame, block_sparsity, flop_layout(name, cfg)
+                ),
+            }
+            if sparse is None:
+                dense_seconds[part] = seconds
+            if part in dense_seconds:
+                record["speedup"] = dense_seconds[part] / seconds
+            records.append(record)
+            print(
+                f"[bench model] {name} {part} rho={rho} {seconds:.2f} s (compile {compile_seconds:.1f} s)",
+                file=sys.stderr,
+            )
+    return records
+
+
+if __name__ == "__main__":
+    import json
+
+    parser = argparse.ArgumentParser(prog="python -m jaxsparse.benchmarks.model")
+    add_arguments(parser)
+    parser.add_argument("--json", action="store_true")
+    print(json.dumps(run(parser.parse_args()), indent=2))

@@ -1,0 +1,351 @@
+"""π³ (yyfz/Pi3) in Flax NNX: DINOv2 patch encoder, alternating frame/global decoder with 5 register
+tokens, three transformer head decoders, pixel-shuffle point/confidence heads and an SVD camera head.
+
+Input images `[B, N, H, W, 3]` in [0, 1] (H, W multiples of 14). Outputs are channels-last with the
+upstream names: `points`, `local_points` `[B, N, H, W, 3]`, `conf` (raw logits) `[B, N, H, W, 1]`,
+`camera_poses` `[B, N, 4, 4]` (camera-to-world, OpenCV). No frame is special: permuting the input
+frames permutes every output. Global attention goes through `jaxsparse.attention.global_attention`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from jaxsparse import attention as attn_lib
+from jaxsparse import geometry
+from jaxsparse.layers import (
+    PARAM_DTYPE,
+    Block,
+    BlockConfig,
+    DinoConfig,
+    DinoEncoder,
+    Rope2D,
+    chunked_map,
+    create_stack,
+    linear,
+    normalize_images,
+    patch_positions,
+    run_alternating,
+    scan_stack,
+)
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class HeadDecoderConfig:
+    """A `TransformerDecoder`: Linear(2C -> dim), `depth` frame-wise RoPE blocks (LayerNorm eps 1e-6,
+    no LayerScale, no qk-norm), Linear(dim -> out)."""
+
+    dim: int = 1024
+    depth: int = 5
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+
+    def block(self) -> BlockConfig:
+        return BlockConfig(dim=self.dim, num_heads=self.num_heads, mlp_ratio=self.mlp_ratio, norm_eps=1e-6)
+
+
+@dataclasses.dataclass(frozen=True)
+class Pi3Config:
+    """π³ architecture; the defaults are the released model (ViT-L encoder, 'large' decoder)."""
+
+    embed_dim: int = 1024  # decoder width; must equal the encoder width (upstream has no projection)
+    depth: int = 36  # decoder blocks: even ones frame-wise, odd ones global
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_register_tokens: int = 5
+    init_values: float = 0.01
+    norm_eps: float = 1e-6  # decoder block norms
+    qk_norm_eps: float = 1e-5  # torch's default: the block does not pass its eps to the qk-norms
+    rope_freq: float = 100.0
+    patch_size: int = 14
+    dino: DinoConfig = DinoConfig(mask_token=False)
+    head: HeadDecoderConfig = HeadDecoderConfig()
+    point_dim: int = 1024  # output width of the point and conf decoders
+    camera_dim: int = 512  # output width of the camera decoder = camera head width
+    dtype: str = "float32"  # encoder, decoder and head decoders
+    head_dtype: str = "float32"  # pixel-shuffle heads, camera head, poses (upstream: fp32 even under autocast)
+    frames_chunk_size: int = 8  # frames per chunk in the frame-wise head decoders and heads
+
+    def __post_init__(self):
+        if self.dino.embed_dim != self.embed_dim:
+            raise ValueError(
+                f"embed_dim: the decoder width must equal the encoder width {self.dino.embed_dim}, "
+                f"got {self.embed_dim}"
+            )
+        if self.depth % 2:
+            raise ValueError(f"depth: expected an even number of decoder blocks, got {self.depth}")
+
+    @property
+    def rounds(self) -> int:
+        """(frame, global) block pairs = number of global layers."""
+        return self.depth // 2
+
+    def block(self) -> BlockConfig:
+        return BlockConfig(
+            dim=self.embed_dim,
+            num_heads=self.num_heads,
+            mlp_ratio=self.mlp_ratio,
+            norm_eps=self.norm_eps,
+            qk_norm=True,
+            qk_norm_eps=self.qk_norm_eps,
+            layer_scale=self.init_values,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Pi3Config:
+        data = dict(data)
+        data["dino"] = DinoConfig(**data["dino"])
+        data["head"] = HeadDecoderConfig(**data["head"])
+        return cls(**data)
+
+
+def small_config() -> Pi3Config:
+    """A small π³ (~10M parameters, head_dim 64) for smoke tests, demos and benchmarks on CPU."""
+    return Pi3Config(
+        embed_dim=256,
+        depth=6,
+        num_heads=4,
+        dino=DinoConfig(embed_dim=256, depth=4, num_heads=4, mask_token=False),
+        head=HeadDecoderConfig(dim=128, depth=2, num_heads=2),
+        point_dim=128,
+        camera_dim=128,
+    )
+
+
+class HeadDecoder(nnx.Module):
+    """Upstream `TransformerDecoder`: projects -> frame-wise RoPE blocks -> linear_out."""
+
+    def __init__(self, cfg: HeadDecoderConfig, in_dim: int, out_dim: int, *, dtype: Any, rngs: nnx.Rngs):
+        self.projects = linear(in_dim, cfg.dim, dtype=dtype, rngs=rngs)
+        block = cfg.block()
+        self.blocks = create_stack(lambda r: Block(block, dtype=dtype, rngs=r), cfg.depth, rngs)
+        self.linear_out = linear(cfg.dim, out_dim, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x: Array, rope: Rope2D) -> tuple[Array, Array]:
+        """x `[M, P, 2C]` (register tokens included) -> (out `[M, P, out]`, block outputs `[M, depth, P, dim]`)."""
+
+        def step(block, h, _):
+            h, _ = block(h, rope)
+            return h, h
+
+        h, block_outs = scan_stack(self.blocks, self.projects(x), step)
+        return self.linear_out(h), jnp.moveaxis(block_outs, 0, 1)
+
+
+class PixelShuffleHead(nnx.Module):
+    """Upstream `LinearPts3d`: per-patch Linear(dim -> c*p*p), then pixel shuffle to `[M, H, W, c]`."""
+
+    def __init__(self, dim: int, channels: int, patch_size: int, *, dtype: Any, rngs: nnx.Rngs):
+        self.channels = channels
+        self.patch_size = patch_size
+        self.proj = linear(dim, channels * patch_size**2, dtype=dtype, rngs=rngs)
+
+    def __call__(self, tokens: Array, grid_hw: tuple[int, int]) -> Array:
+        """tokens `[M, h*w, dim]` (patches only) -> `[M, h*p, w*p, c]`."""
+        m = tokens.shape[0]
+        (gh, gw), p, c = grid_hw, self.patch_size, self.channels
+        # channel k = ch*p*p + i*p + j of patch (y, x) is pixel (p*y + i, p*x + j) of channel ch
+        x = self.proj(tokens).reshape(m, gh, gw, c, p, p).transpose(0, 1, 4, 2, 5, 3)
+        return x.reshape(m, gh * p, gw * p, c)
+
+
+class ResidualMlp(nnx.Module):
+    """Upstream `ResConvBlock` (per-token Linear layers despite the name): x + relu(L3 relu(L2 relu(L1 x)))."""
+
+    def __init__(self, dim: int, *, dtype: Any, rngs: nnx.Rngs):
+        self.res_conv1 = linear(dim, dim, dtype=dtype, rngs=rngs)
+        self.res_conv2 = linear(dim, dim, dtype=dtype, rngs=rngs)
+        self.res_conv3 = linear(dim, dim, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x: Array) -> Array:
+        h = jax.nn.relu(self.res_conv1(x))
+        h = jax.nn.relu(self.res_conv2(h))
+        return x + jax.nn.relu(self.res_conv3(h))
+
+
+def svd_rotation(rot9: Array) -> Array:
+    """`[..., 9]` -> nearest proper rotation `[..., 3, 3]` of the row-normalised row-major 3x3 M:
+    with M^T = U S V^T, R = V diag(1, 1, det(V U^T)) U^T (independent of the SVD's sign choices)."""
+    m = rot9.reshape(rot9.shape[:-1] + (3, 3))
+    m = m / jnp.maximum(jnp.linalg.norm(m, axis=-1, keepdims=True), 1e-12)
+    u, _, vh = jnp.linalg.svd(jnp.swapaxes(m, -1, -2))
+    v, u_t = jnp.swapaxes(vh, -1, -2), jnp.swapaxes(u, -1, -2)
+    det = jnp.linalg.det(v @ u_t)
+    flip = jnp.stack([jnp.ones_like(det), jnp.ones_like(det), det], axis=-1)
+    return v @ (flip[..., :, None] * u_t)
+
+
+class CameraHead(nnx.Module):
+    """Two residual MLPs per token, mean over patches, MLP, then translation and SVD rotation."""
+
+    def __init__(self, dim: int, *, dtype: Any, rngs: nnx.Rngs):
+        self.res_conv = nnx.List([ResidualMlp(dim, dtype=dtype, rngs=rngs) for _ in range(2)])
+        self.more_mlps = nnx.List([linear(dim, dim, dtype=dtype, rngs=rngs) for _ in range(2)])
+        self.fc_t = linear(dim, 3, dtype=dtype, rngs=rngs)
+        self.fc_rot = linear(dim, 9, dtype=dtype, rngs=rngs)
+
+    def __call__(self, tokens: Array) -> dict[str, Array]:
+        """tokens `[M, h*w, dim]` (patches only) -> `camera_poses [M, 4, 4]` and the raw features."""
+        for block in self.res_conv:
+            tokens = block(tokens)
+        feat = jnp.mean(tokens, axis=1)
+        for layer in self.more_mlps:
+            feat = jax.nn.relu(layer(feat))
+        translation, rot9 = self.fc_t(feat), self.fc_rot(feat)
+        rotation = svd_rotation(rot9)
+        pose = geometry.as_homogeneous(jnp.concatenate([rotation, translation[..., None]], axis=-1))
+        return {"cam_feat": feat, "cam_t_raw": translation, "cam_rot9_raw": rot9, "camera_poses": pose}
+
+
+class Pi3(nnx.Module):
+    """π³: `model(images [B, N, H, W, 3]) -> dict` of point maps, confidence logits and camera poses."""
+
+    def __init__(self, cfg: Pi3Config, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        dtype, head_dtype = jnp.dtype(cfg.dtype), jnp.dtype(cfg.head_dtype)
+        self.dtype, self.head_dtype = dtype, head_dtype
+        c = cfg.embed_dim
+        self.encoder = DinoEncoder(cfg.dino, dtype=dtype, rngs=rngs)
+        # the same register tokens for every frame: no reference frame (permutation equivariance)
+        self.register_token = nnx.Param(
+            jax.random.normal(rngs.params(), (1, 1, cfg.num_register_tokens, c), PARAM_DTYPE) * 1e-6
+        )
+        block = cfg.block()
+        # upstream decoder.{2j} / decoder.{2j+1}
+        self.frame_blocks = create_stack(lambda r: Block(block, dtype=dtype, rngs=r), cfg.rounds, rngs)
+        self.global_blocks = create_stack(lambda r: Block(block, dtype=dtype, rngs=r), cfg.rounds, rngs)
+        self.point_decoder = HeadDecoder(cfg.head, 2 * c, cfg.point_dim, dtype=dtype, rngs=rngs)
+        self.conf_decoder = HeadDecoder(cfg.head, 2 * c, cfg.point_dim, dtype=dtype, rngs=rngs)
+        self.camera_decoder = HeadDecoder(cfg.head, 2 * c, cfg.camera_dim, dtype=dtype, rngs=rngs)
+        self.point_head = PixelShuffleHead(cfg.point_dim, 3, cfg.patch_size, dtype=head_dtype, rngs=rngs)
+        self.conf_head = PixelShuffleHead(cfg.point_dim, 1, cfg.patch_size, dtype=head_dtype, rngs=rngs)
+        self.camera_head = CameraHead(cfg.camera_dim, dtype=head_dtype, rngs=rngs)
+
+    def decode(
+        self, patches: Array, frames: int, grid_hw: tuple[int, int], sparse: attn_lib.SparseConfig | None,
+        keep_all_layers: bool,
+    ) -> dict[str, Array]:
+        """Encoder patches `[B*N, h*w, C]` -> `dec_out [B*N, P, 2C]` = concat(last frame block, last
+        global block), `dec_tokens_in`, per-global-layer `attention_stats` and (`keep_all_layers`)
+        `dec_hidden [depth, B*N, P, C]`."""
+        cfg = self.cfg
+        r = cfg.num_register_tokens
+        regs = jnp.broadcast_to(self.register_token[...][0].astype(self.dtype), (patches.shape[0], r, cfg.embed_dim))
+        tokens = jnp.concatenate([regs, patches], axis=1)
+        rope = Rope2D.create(patch_positions(*grid_hw, r), cfg.embed_dim // cfg.num_heads, cfg.rope_freq, self.dtype)
+        layout = attn_lib.TokenLayout(frames=frames, special=r, patch=grid_hw[0] * grid_hw[1])
+        kept, rounds_out, stats = run_alternating(
+            self.frame_blocks, self.global_blocks, tokens, rope, layout, sparse,
+            kept=(cfg.rounds - 1,), keep_all=keep_all_layers,
+        )
+        out = {"dec_tokens_in": tokens, "dec_out": kept[0], "attention_stats": stats}
+        if keep_all_layers:
+            # [rounds, BN, P, 2C] -> [depth, BN, P, C]: block 2j is the frame half of round j
+            c = cfg.embed_dim
+            out["dec_hidden"] = jnp.stack([rounds_out[..., :c], rounds_out[..., c:]], axis=1).reshape(
+                (cfg.depth,) + rounds_out.shape[1:-1] + (c,)
+            )
+        return out
+
+    def heads(self, dec_out: Array, image_hw: tuple[int, int]) -> dict[str, Array]:
+        """Frame-wise heads: dec_out `[M, P, 2C]` -> per-frame outputs (leading axis M)."""
+        cfg = self.cfg
+        r = cfg.num_register_tokens
+        grid_hw = (image_hw[0] // cfg.patch_size, image_hw[1] // cfg.patch_size)
+        head_dim = cfg.head.dim // cfg.head.num_heads
+        rope = Rope2D.create(patch_positions(*grid_hw, r), head_dim, cfg.rope_freq, self.dtype)
+        out: dict[str, Array] = {}
+        hidden = {}
+        for name in ("point", "conf", "camera"):
+            hidden[name], out[f"{name}_decoder_block_out"] = getattr(self, f"{name}_decoder")(dec_out, rope)
+            out[f"{name}_hidden"] = hidden[name]
+        # the heads see the register tokens inside the decoders; only now are they dropped
+        point_raw = self.point_head(hidden["point"][:, r:].astype(self.head_dtype), grid_hw)
+        depth = jnp.exp(point_raw[..., 2:])
+        local_points = jnp.concatenate([point_raw[..., :2] * depth, depth], axis=-1)
+        out["point_raw"] = point_raw
+        out["local_points"] = local_points
+        out["conf"] = self.conf_head(hidden["conf"][:, r:].astype(self.head_dtype), grid_hw)
+        out.update(self.camera_head(hidden["camera"][:, r:].astype(self.head_dtype)))
+        pose = out["camera_poses"]
+        out["points"] = (
+            jnp.einsum("mij,mhwj->mhwi", pose[:, :3, :3], local_points) + pose[:, None, None, :3, 3]
+        )
+        return out
+
+    def __call__(
+        self,
+        images: Array,
+        sparse: attn_lib.SparseConfig | None = None,
+        keep_all_layers: bool = False,
+    ) -> dict[str, Any]:
+        """images `[B, N, H, W, 3]` in [0, 1] -> `points`, `local_points`, `conf`, `camera_poses` and
+        `attention_stats` (`block_sparsity`, `skipped_fraction`: arrays `[depth // 2]`, one per global
+        layer). `keep_all_layers` adds the intermediates, batch-major: `enc_patch_tokens [B, N, hw, C]`,
+        `dec_tokens_in [B, N, P, C]`, `dec_hidden [depth, B, N, P, C]`, `dec_out [B, N, P, 2C]`,
+        `{point,conf,camera}_hidden [B, N, P, out]`, `{..}_decoder_block_out [head_depth, B, N, P, dim]`,
+        `point_raw [B, N, H, W, 3]` (channel 2 = log depth), `cam_feat`, `cam_t_raw`, `cam_rot9_raw`."""
+        cfg = self.cfg
+        if images.ndim != 5 or images.shape[-1] != 3:
+            raise ValueError(f"images: expected [B, N, H, W, 3], got shape {tuple(images.shape)}")
+        b, n, h, w, _ = images.shape
+        if h % cfg.patch_size or w % cfg.patch_size:
+            raise ValueError(f"images: H and W must be multiples of {cfg.patch_size}, got {h}x{w}")
+        grid_hw = (h // cfg.patch_size, w // cfg.patch_size)
+        patches = self.encoder(normalize_images(images.reshape(b * n, h, w, 3), self.dtype))
+        dec = self.decode(patches, n, grid_hw, sparse, keep_all_layers)
+        heads = chunked_map(lambda t: self.heads(t, (h, w)), dec["dec_out"], cfg.frames_chunk_size)
+
+        def frames_view(t: Array, axis: int = 0) -> Array:
+            return t.reshape(t.shape[:axis] + (b, n) + t.shape[axis + 1 :])
+
+        out: dict[str, Any] = {k: frames_view(heads[k]) for k in ("points", "local_points", "conf", "camera_poses")}
+        out["attention_stats"] = dec["attention_stats"]
+        if keep_all_layers:
+            out["enc_patch_tokens"] = frames_view(patches)
+            out["dec_tokens_in"] = frames_view(dec["dec_tokens_in"])
+            out["dec_out"] = frames_view(dec["dec_out"])
+            out["dec_hidden"] = frames_view(dec["dec_hidden"], axis=1)
+            for name in ("point", "conf", "camera"):
+                out[f"{name}_hidden"] = frames_view(heads[f"{name}_hidden"])
+                blocks = jnp.moveaxis(heads[f"{name}_decoder_block_out"], 1, 0)
+                out[f"{name}_decoder_block_out"] = frames_view(blocks, axis=1)
+            for key in ("point_raw", "cam_feat", "cam_t_raw", "cam_rot9_raw"):
+                out[key] = frames_view(heads[key])
+        return out
+
+
+def standard_outputs(outputs: dict[str, Any], image_hw: tuple[int, int]) -> dict[str, Array]:
+    """π³ outputs -> the model-independent fields of a `Reconstruction` (all `[B, S, ...]`).
+
+    `world_points` = points; `conf_logits` the raw logits `[B, S, H, W]`, `world_points_conf` and
+    `depth_conf` their sigmoid; `depth [B, S, H, W, 1]` the z of the local points; `extrinsic
+    [B, S, 3, 4]` OpenCV world-to-camera (the inverse of π³'s camera-to-world poses); `intrinsic
+    [B, S, 3, 3]` fitted to the local points by `geometry.intrinsics_from_local_points`: per frame,
+    confidence-weighted (sigmoid) linear least squares of the pixel centres `u + 0.5`, `v + 0.5`
+    against `x/z`, `y/z` with the principal point at the image centre.
+    """
+    local_points = outputs["local_points"]
+    if tuple(local_points.shape[2:4]) != tuple(image_hw):
+        raise ValueError(f"image_hw: expected {tuple(local_points.shape[2:4])} (the point maps), got {image_hw}")
+    logits = outputs["conf"][..., 0]
+    probability = jax.nn.sigmoid(logits)
+    return {
+        "world_points": outputs["points"],
+        "world_points_conf": probability,
+        "conf_logits": logits,
+        "depth": local_points[..., 2:3],
+        "depth_conf": probability,
+        "extrinsic": geometry.c2w_to_w2c(outputs["camera_poses"]),
+        "intrinsic": geometry.intrinsics_from_local_points(local_points, conf=probability),
+    }
