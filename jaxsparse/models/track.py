@@ -154,9 +154,9 @@ def bilinear_corners(x: Array, y: Array, height: int, width: int, padding: str) 
         x = jnp.clip(x, 0.0, width - 1.0)
         y = jnp.clip(y, 0.0, height - 1.0)
     x0, y0 = jnp.floor(x), jnp.floor(y)
-    east, south = x - x0, y - y0  # distance to the west / north taps
-    west, north = 1.0 - east, 1.0 - south
-    weights = (north * west, north * east, south * west, south * east)
+    frac_x, frac_y = x - x0, y - y0
+    rest_x, rest_y = 1.0 - frac_x, 1.0 - frac_y
+    weights = (rest_y * rest_x, rest_y * frac_x, frac_y * rest_x, frac_y * frac_x)
     # clip before the int cast so far-away points stay outside (and never overflow)
     col0 = jnp.clip(x0, -2.0, width + 1.0).astype(jnp.int32)
     row0 = jnp.clip(y0, -2.0, height + 1.0).astype(jnp.int32)
