@@ -8,6 +8,7 @@ from typing import Any
 
 from jaxsparse.layers import DinoConfig
 from jaxsparse.models.dpt import DPTConfig
+from jaxsparse.models.track import TrackHeadConfig
 from jaxsparse.models.vggt import CameraHeadConfig, VGGTConfig
 
 DINO_PRESETS = {  # upstream `patch_embed` names -> (embed_dim, depth, num_heads)
@@ -33,6 +34,46 @@ def _dpt(kw: dict[str, Any]) -> DPTConfig:
         pos_embed=kw.get("pos_embed", True),
         feature_only=kw.get("feature_only", False),
         down_ratio=kw.get("down_ratio", 1),
+    )
+
+
+def _track_head(ctor: dict[str, dict[str, Any]], forward: dict[str, Any]) -> TrackHeadConfig | None:
+    """TrackHeadConfig from the `track_head` entry and, where the fixture replaced them, its
+    `track_head.feature_extractor` (DPT) and `track_head.tracker` (BaseTrackerPredictor) entries."""
+    if "track_head" not in ctor:
+        return None
+    head = ctor["track_head"]
+    features = head.get("features", 128)
+    extractor = ctor.get(
+        "track_head.feature_extractor",
+        {"features": features, "feature_only": True, "down_ratio": 2, "pos_embed": False},
+    )
+    defaults = {  # what TrackHead passes to BaseTrackerPredictor, then its own defaults
+        "stride": head.get("stride", 2),
+        "corr_levels": head.get("corr_levels", 7),
+        "corr_radius": head.get("corr_radius", 4),
+        "latent_dim": features,
+        "hidden_size": head.get("hidden_size", 384),
+        "predict_conf": head.get("predict_conf", True),
+        "use_spaceatt": True,
+        "depth": 6,
+        "max_scale": 518,
+    }
+    tracker = {**defaults, **ctor.get("track_head.tracker", {})}
+    fe = _dpt(extractor)
+    if tracker["latent_dim"] != fe.features:
+        raise ValueError(f"track head: tracker latent_dim {tracker['latent_dim']} != features {fe.features}")
+    return TrackHeadConfig(
+        feature_extractor=fe,
+        iters=forward.get("track_iters", head.get("iters", 4)),
+        stride=tracker["stride"],
+        corr_levels=tracker["corr_levels"],
+        corr_radius=tracker["corr_radius"],
+        hidden_size=tracker["hidden_size"],
+        depth=tracker["depth"],
+        max_scale=float(tracker["max_scale"]),
+        predict_conf=tracker["predict_conf"],
+        space_attention=tracker["use_spaceatt"],
     )
 
 
@@ -80,5 +121,47 @@ def vggt_config(path: Path) -> VGGTConfig:
         ),
         depth_head=_dpt(ctor["depth_head"]) if "depth_head" in ctor else None,
         point_head=_dpt(ctor["point_head"]) if "point_head" in ctor else None,
+        track_head=_track_head(ctor, forward),
         frames_chunk_size=forward.get("dpt_frames_chunk_size", 8),
+    )
+
+
+def pi3_config(path: Path):
+    """Pi3Config of the fixture set whose `config.json` (its `sizes`) is at `path`."""
+    from jaxsparse.models.pi3 import HeadDecoderConfig, Pi3Config
+
+    sizes = json.loads(Path(path).read_text())["sizes"]
+    if sizes.get("pos_type", "rope100") != "rope100":
+        raise ValueError(f"pos_type: only 'rope100' is supported, got {sizes['pos_type']!r}")
+    if not sizes.get("dec_qk_norm", True):
+        raise ValueError("dec_qk_norm: the pi3 decoder always has qk-norm, got False")
+    encoder = DinoConfig(
+        embed_dim=sizes["enc_embed_dim"],
+        depth=sizes["enc_depth"],
+        num_heads=sizes["enc_num_heads"],
+        mlp_ratio=sizes.get("enc_mlp_ratio", 4.0),
+        num_register_tokens=sizes.get("enc_num_register_tokens", 4),
+        patch_size=sizes.get("patch_size", 14),
+        img_size=sizes.get("enc_img_size", 518),
+        init_values=sizes.get("enc_init_values", 1.0),
+        mask_token=False,
+    )
+    return Pi3Config(
+        embed_dim=sizes["dec_embed_dim"],
+        decoder_depth=sizes["dec_depth"],
+        num_heads=sizes["dec_num_heads"],
+        mlp_ratio=sizes.get("dec_mlp_ratio", 4.0),
+        num_register_tokens=sizes.get("num_register_tokens", 5),
+        init_values=sizes.get("dec_init_values", 0.01),
+        norm_eps=sizes.get("dec_norm_eps", 1e-6),
+        patch_size=sizes.get("patch_size", 14),
+        encoder=encoder,
+        head=HeadDecoderConfig(
+            dim=sizes["head_embed_dim"],
+            depth=sizes["head_depth"],
+            num_heads=sizes["head_num_heads"],
+            mlp_ratio=sizes.get("head_mlp_ratio", 4.0),
+        ),
+        point_dim=sizes["point_out_dim"],
+        camera_dim=sizes["camera_out_dim"],
     )
