@@ -14,9 +14,13 @@ from jaxsparse.convert.vggt import leaf_name
 
 _DECODER = re.compile(r"^decoder\.(\d+)\.(.+)$")
 _STACKS = re.compile(r"^(encoder\.blocks|(?:point|conf|camera)_decoder\.blocks)\.(\d+)\.(.+)$")
-# nn.Sequential(Linear, ReLU, Linear, ReLU): the Linear layers sit at indices 0 and 2
-_MORE_MLPS = re.compile(r"^camera_head\.more_mlps\.([02])\.")
+# nn.Sequential(Linear, ReLU, Linear, ReLU): its Linear layers 0 and 2 are our more_mlps 0 and 1
+_MORE_MLPS = re.compile(r"^camera_head\.more_mlps\.(\d+)\.")
+_MORE_MLPS_INDEX = {"0": "0", "2": "1"}
 _BUFFERS = {"image_mean", "image_std"}
+# our stacked parameters: reachable only through a layer index
+_STACKED = ("frame_blocks.", "global_blocks.", "encoder.blocks.", "point_decoder.blocks.", "conf_decoder.blocks.",
+            "camera_decoder.blocks.")
 
 
 def make_rule(expected: set[str]):
@@ -32,9 +36,12 @@ def make_rule(expected: set[str]):
             path, layer = f"{'global' if index % 2 else 'frame'}_blocks.{match[2]}", index // 2
         elif match := _STACKS.match(key):
             path, layer = f"{match[1]}.{match[3]}", int(match[2])
-        path = _MORE_MLPS.sub(lambda m: f"camera_head.more_mlps.{int(m[1]) // 2}.", path)
+        elif match := _MORE_MLPS.match(key):
+            if match[1] not in _MORE_MLPS_INDEX:
+                return None
+            path = f"camera_head.more_mlps.{_MORE_MLPS_INDEX[match[1]]}.{key[match.end():]}"
         path = leaf_name(path, expected)
-        if path not in expected:
+        if path not in expected or (layer is None and path.startswith(_STACKED)):
             return None
         return Target(path, layer)
 

@@ -246,6 +246,12 @@ def slice_layers(state: nnx.State, start: int, stop: int) -> nnx.State:
     return jax.tree.map(lambda a: a[start:stop], state)
 
 
+def layer_of(stack: nnx.Module, index: int) -> nnx.Module:
+    """Layer `index` of a stacked module, as a standalone module (for debugging and tests)."""
+    graphdef, state = nnx.split(stack)
+    return nnx.merge(graphdef, jax.tree.map(lambda a: a[index], state))
+
+
 def scan_stack(
     stacks: nnx.Module | tuple[nnx.Module, ...],
     carry: Any,
@@ -283,6 +289,75 @@ def run_blocks(stack: nnx.Module, x: Array, rope: Rope2D | None = None) -> Array
 
     x, _ = scan_stack(stack, x, step)
     return x
+
+
+def sparse_segments(rounds: int, sparse: attn_lib.SparseConfig | None) -> list[tuple[int, int, bool]]:
+    """Maximal runs `(start, stop, is_sparse)` of consecutive global layers with the same mode."""
+    flags = [sparse is not None and sparse.layer_is_sparse(i) for i in range(rounds)]
+    runs, start = [], 0
+    for i in range(1, rounds + 1):
+        if i == rounds or flags[i] != flags[start]:
+            runs.append((start, i, flags[start]))
+            start = i
+    return runs
+
+
+def run_alternating(
+    frame_blocks: nnx.Module,
+    global_blocks: nnx.Module,
+    x: Array,
+    rope: Rope2D,
+    layout: attn_lib.TokenLayout,
+    sparse: attn_lib.SparseConfig | None = None,
+    kept: tuple[int, ...] = (),
+    keep_all: bool = False,
+) -> tuple[Array, Array | None, Stats]:
+    """Rounds of (frame block, global block) over tokens x `[B*S, P, C]`, S = `layout.frames`.
+
+    Round i runs `frame_blocks[i]` on every frame, then `global_blocks[i]` on the S frames of each
+    sequence jointly through `attention.global_attention` (sparse where `sparse` selects global
+    layer i). One lax.scan per run of rounds of the same mode, so a dense model compiles one round.
+    Returns `kept_out [len(kept), B*S, P, 2C]` (concat(frame_out, global_out) of the `kept` rounds),
+    `all_out [rounds, B*S, P, 2C]` (None unless `keep_all`) and the per-global-layer stats `[rounds]`.
+    """
+    rounds = jax.tree.leaves(nnx.state(frame_blocks))[0].shape[0]
+    slot = np.array([kept.index(i) if i in kept else 0 for i in range(rounds)], np.int32)
+    is_kept = np.array([i in kept for i in range(rounds)])
+    buffer = jnp.zeros((len(kept),) + x.shape[:2] + (2 * x.shape[-1],), x.dtype)
+
+    def make_step(sparse_layer: bool):
+        def global_attend(q, k, v):
+            return attn_lib.global_attention(q, k, v, layout, sparse if sparse_layer else None)
+
+        def step(blocks, carry, xs):
+            frame_block, global_block = blocks
+            tokens, kept_buf = carry
+            layer_slot, keep = xs
+            frame_out, _ = frame_block(tokens, rope)
+            tokens, stats = global_block(frame_out, rope, global_attend, group=layout.frames)
+            out = jnp.concatenate([frame_out, tokens], axis=-1)
+            current = jax.lax.dynamic_index_in_dim(kept_buf, layer_slot, keepdims=False)
+            kept_buf = jax.lax.dynamic_update_index_in_dim(kept_buf, jnp.where(keep, out, current), layer_slot, 0)
+            return (tokens, kept_buf), (stats, out if keep_all else None)
+
+        return step
+
+    carry = (x, buffer)
+    stats_parts, all_parts = [], []
+    for start, stop, sparse_layer in sparse_segments(rounds, sparse):
+        carry, (stats, outs) = scan_stack(
+            (frame_blocks, global_blocks),
+            carry,
+            make_step(sparse_layer),
+            xs=(slot[start:stop], is_kept[start:stop]),
+            start=start,
+            stop=stop,
+        )
+        stats_parts.append(stats)
+        all_parts.append(outs)
+    stats = jax.tree.map(lambda *a: jnp.concatenate(a), *stats_parts)
+    all_out = jnp.concatenate(all_parts, axis=0) if keep_all else None
+    return carry[1], all_out, stats
 
 
 # ----------------------------------------------------------------------------------------------
@@ -374,7 +449,9 @@ class DinoEncoder(nnx.Module):
         x = self.patch_embed(images.astype(self.dtype))
         cls = jnp.broadcast_to(self.cls_token[...].astype(x.dtype), (n, 1, x.shape[-1]))
         x = jnp.concatenate([cls, x], axis=1)
-        x = x + resize_pos_embed(self.pos_embed[...], grid, (height, width)).astype(x.dtype)
+        # resized in at least float32, float64 in a float64 model (the table is stored in float32)
+        table = self.pos_embed[...].astype(accum_dtype(self.dtype))
+        x = x + resize_pos_embed(table, grid, (height, width)).astype(x.dtype)
         regs = jnp.broadcast_to(self.register_tokens[...].astype(x.dtype), (n,) + self.register_tokens.shape[1:])
         return jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)
 
@@ -390,8 +467,9 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 def normalize_images(images: Array, dtype: Any) -> Array:
     """images in [0, 1], channels last -> ImageNet-normalized, in `dtype` (at least float32 math)."""
     acc = accum_dtype(dtype)
-    mean = jnp.asarray(IMAGENET_MEAN, acc)
-    std = jnp.asarray(IMAGENET_STD, acc)
+    # the constants as upstream holds them: float32 buffers (matters only in a float64 run)
+    mean = jnp.asarray(np.float32(IMAGENET_MEAN), acc)
+    std = jnp.asarray(np.float32(IMAGENET_STD), acc)
     return ((images.astype(acc) - mean) / std).astype(dtype)
 
 

@@ -25,6 +25,7 @@ from jaxsparse.layers import (
     DinoConfig,
     DinoEncoder,
     Rope2D,
+    accum_dtype,
     chunked_map,
     create_stack,
     linear,
@@ -56,7 +57,7 @@ class Pi3Config:
     """π³ architecture; the defaults are the released model (ViT-L encoder, 'large' decoder)."""
 
     embed_dim: int = 1024  # decoder width; must equal the encoder width (upstream has no projection)
-    depth: int = 36  # decoder blocks: even ones frame-wise, odd ones global
+    decoder_depth: int = 36  # decoder blocks: even ones frame-wise, odd ones global
     num_heads: int = 16
     mlp_ratio: float = 4.0
     num_register_tokens: int = 5
@@ -65,27 +66,33 @@ class Pi3Config:
     qk_norm_eps: float = 1e-5  # torch's default: the block does not pass its eps to the qk-norms
     rope_freq: float = 100.0
     patch_size: int = 14
-    dino: DinoConfig = DinoConfig(mask_token=False)
+    encoder: DinoConfig = DinoConfig(mask_token=False)
     head: HeadDecoderConfig = HeadDecoderConfig()
     point_dim: int = 1024  # output width of the point and conf decoders
     camera_dim: int = 512  # output width of the camera decoder = camera head width
-    dtype: str = "float32"  # encoder, decoder and head decoders
-    head_dtype: str = "float32"  # pixel-shuffle heads, camera head, poses (upstream: fp32 even under autocast)
+    # encoder, decoder and head decoders; the pixel-shuffle and camera heads run in at least float32
+    # (upstream: fp32 even under autocast), float64 in a float64 model
+    dtype: str = "float32"
     frames_chunk_size: int = 8  # frames per chunk in the frame-wise head decoders and heads
 
     def __post_init__(self):
-        if self.dino.embed_dim != self.embed_dim:
+        if self.encoder.embed_dim != self.embed_dim:
             raise ValueError(
-                f"embed_dim: the decoder width must equal the encoder width {self.dino.embed_dim}, "
+                f"embed_dim: the decoder width must equal the encoder width {self.encoder.embed_dim}, "
                 f"got {self.embed_dim}"
             )
-        if self.depth % 2:
-            raise ValueError(f"depth: expected an even number of decoder blocks, got {self.depth}")
+        if self.decoder_depth % 2:
+            raise ValueError(f"decoder_depth: expected an even number of blocks, got {self.decoder_depth}")
 
     @property
     def rounds(self) -> int:
         """(frame, global) block pairs = number of global layers."""
-        return self.depth // 2
+        return self.decoder_depth // 2
+
+    @property
+    def num_special(self) -> int:
+        """Special tokens per frame in the decoder: the registers (there is no camera token)."""
+        return self.num_register_tokens
 
     def block(self) -> BlockConfig:
         return BlockConfig(
@@ -104,7 +111,7 @@ class Pi3Config:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Pi3Config:
         data = dict(data)
-        data["dino"] = DinoConfig(**data["dino"])
+        data["encoder"] = DinoConfig(**data["encoder"])
         data["head"] = HeadDecoderConfig(**data["head"])
         return cls(**data)
 
@@ -113,9 +120,9 @@ def small_config() -> Pi3Config:
     """A small π³ (~10M parameters, head_dim 64) for smoke tests, demos and benchmarks on CPU."""
     return Pi3Config(
         embed_dim=256,
-        depth=6,
+        decoder_depth=6,
         num_heads=4,
-        dino=DinoConfig(embed_dim=256, depth=4, num_heads=4, mask_token=False),
+        encoder=DinoConfig(embed_dim=256, depth=4, num_heads=4, mask_token=False),
         head=HeadDecoderConfig(dim=128, depth=2, num_heads=2),
         point_dim=128,
         camera_dim=128,
@@ -212,16 +219,17 @@ class Pi3(nnx.Module):
 
     def __init__(self, cfg: Pi3Config, *, rngs: nnx.Rngs):
         self.cfg = cfg
-        dtype, head_dtype = jnp.dtype(cfg.dtype), jnp.dtype(cfg.head_dtype)
+        dtype = jnp.dtype(cfg.dtype)
+        head_dtype = accum_dtype(dtype)
         self.dtype, self.head_dtype = dtype, head_dtype
         c = cfg.embed_dim
-        self.encoder = DinoEncoder(cfg.dino, dtype=dtype, rngs=rngs)
+        self.encoder = DinoEncoder(cfg.encoder, dtype=dtype, rngs=rngs)
         # the same register tokens for every frame: no reference frame (permutation equivariance)
         self.register_token = nnx.Param(
             jax.random.normal(rngs.params(), (1, 1, cfg.num_register_tokens, c), PARAM_DTYPE) * 1e-6
         )
         block = cfg.block()
-        # upstream decoder.{2j} / decoder.{2j+1}
+        # upstream decoder.{2j} and decoder.{2j+1}
         self.frame_blocks = create_stack(lambda r: Block(block, dtype=dtype, rngs=r), cfg.rounds, rngs)
         self.global_blocks = create_stack(lambda r: Block(block, dtype=dtype, rngs=r), cfg.rounds, rngs)
         self.point_decoder = HeadDecoder(cfg.head, 2 * c, cfg.point_dim, dtype=dtype, rngs=rngs)
@@ -231,45 +239,58 @@ class Pi3(nnx.Module):
         self.conf_head = PixelShuffleHead(cfg.point_dim, 1, cfg.patch_size, dtype=head_dtype, rngs=rngs)
         self.camera_head = CameraHead(cfg.camera_dim, dtype=head_dtype, rngs=rngs)
 
-    def decode(
-        self, patches: Array, frames: int, grid_hw: tuple[int, int], sparse: attn_lib.SparseConfig | None,
-        keep_all_layers: bool,
+    def _check_images(self, images: Array) -> None:
+        if images.ndim != 5 or images.shape[-1] != 3:
+            raise ValueError(f"images: expected [B, N, H, W, 3], got shape {tuple(images.shape)}")
+        p = self.cfg.patch_size
+        if images.shape[2] % p or images.shape[3] % p:
+            raise ValueError(f"images: H and W must be multiples of {p}, got {images.shape[2]}x{images.shape[3]}")
+
+    def aggregate(
+        self, images: Array, sparse: attn_lib.SparseConfig | None = None, keep_all_layers: bool = False
     ) -> dict[str, Array]:
-        """Encoder patches `[B*N, h*w, C]` -> `dec_out [B*N, P, 2C]` = concat(last frame block, last
-        global block), `dec_tokens_in`, per-global-layer `attention_stats` and (`keep_all_layers`)
-        `dec_hidden [depth, B*N, P, C]`."""
+        """Encoder + decoder. images `[B, N, H, W, 3]` in [0, 1] -> `dec_out [B*N, P, 2C]` =
+        concat(last frame block, last global block) and `attention_stats` (arrays `[decoder_depth // 2]`);
+        with `keep_all_layers` also `enc_patch_tokens [B*N, hw, C]`, `dec_tokens_in [B*N, P, C]` and
+        `dec_hidden [decoder_depth, B*N, P, C]`. P = registers + h*w tokens per frame."""
+        self._check_images(images)
         cfg = self.cfg
+        b, n, h, w, _ = images.shape
+        grid_hw = (h // cfg.patch_size, w // cfg.patch_size)
+        patches = self.encoder(normalize_images(images.reshape(b * n, h, w, 3), self.dtype))
         r = cfg.num_register_tokens
-        regs = jnp.broadcast_to(self.register_token[...][0].astype(self.dtype), (patches.shape[0], r, cfg.embed_dim))
+        regs = jnp.broadcast_to(self.register_token[...][0].astype(self.dtype), (b * n, r, cfg.embed_dim))
         tokens = jnp.concatenate([regs, patches], axis=1)
         rope = Rope2D.create(patch_positions(*grid_hw, r), cfg.embed_dim // cfg.num_heads, cfg.rope_freq, self.dtype)
-        layout = attn_lib.TokenLayout(frames=frames, special=r, patch=grid_hw[0] * grid_hw[1])
+        layout = attn_lib.TokenLayout(frames=n, special=r, patch=grid_hw[0] * grid_hw[1])
         kept, rounds_out, stats = run_alternating(
             self.frame_blocks, self.global_blocks, tokens, rope, layout, sparse,
             kept=(cfg.rounds - 1,), keep_all=keep_all_layers,
         )
-        out = {"dec_tokens_in": tokens, "dec_out": kept[0], "attention_stats": stats}
+        out = {"dec_out": kept[0], "attention_stats": stats}
         if keep_all_layers:
             # [rounds, BN, P, 2C] -> [depth, BN, P, C]: block 2j is the frame half of round j
             c = cfg.embed_dim
-            out["dec_hidden"] = jnp.stack([rounds_out[..., :c], rounds_out[..., c:]], axis=1).reshape(
-                (cfg.depth,) + rounds_out.shape[1:-1] + (c,)
-            )
+            hidden = jnp.stack([rounds_out[..., :c], rounds_out[..., c:]], axis=1)
+            out["dec_hidden"] = hidden.reshape((cfg.decoder_depth,) + rounds_out.shape[1:-1] + (c,))
+            out["enc_patch_tokens"] = patches
+            out["dec_tokens_in"] = tokens
         return out
 
     def heads(self, dec_out: Array, image_hw: tuple[int, int]) -> dict[str, Array]:
-        """Frame-wise heads: dec_out `[M, P, 2C]` -> per-frame outputs (leading axis M)."""
+        """Frame-wise heads: dec_out `[M, P, 2C]` -> per-frame outputs, leading axis M (rows independent)."""
         cfg = self.cfg
         r = cfg.num_register_tokens
         grid_hw = (image_hw[0] // cfg.patch_size, image_hw[1] // cfg.patch_size)
-        head_dim = cfg.head.dim // cfg.head.num_heads
-        rope = Rope2D.create(patch_positions(*grid_hw, r), head_dim, cfg.rope_freq, self.dtype)
+        rope = Rope2D.create(
+            patch_positions(*grid_hw, r), cfg.head.dim // cfg.head.num_heads, cfg.rope_freq, self.dtype
+        )
         out: dict[str, Array] = {}
         hidden = {}
         for name in ("point", "conf", "camera"):
             hidden[name], out[f"{name}_decoder_block_out"] = getattr(self, f"{name}_decoder")(dec_out, rope)
             out[f"{name}_hidden"] = hidden[name]
-        # the heads see the register tokens inside the decoders; only now are they dropped
+        # the decoders attend over the register tokens too; only now are they dropped
         point_raw = self.point_head(hidden["point"][:, r:].astype(self.head_dtype), grid_hw)
         depth = jnp.exp(point_raw[..., 2:])
         local_points = jnp.concatenate([point_raw[..., :2] * depth, depth], axis=-1)
@@ -278,9 +299,7 @@ class Pi3(nnx.Module):
         out["conf"] = self.conf_head(hidden["conf"][:, r:].astype(self.head_dtype), grid_hw)
         out.update(self.camera_head(hidden["camera"][:, r:].astype(self.head_dtype)))
         pose = out["camera_poses"]
-        out["points"] = (
-            jnp.einsum("mij,mhwj->mhwi", pose[:, :3, :3], local_points) + pose[:, None, None, :3, 3]
-        )
+        out["points"] = jnp.einsum("mij,mhwj->mhwi", pose[:, :3, :3], local_points) + pose[:, None, None, :3, 3]
         return out
 
     def __call__(
@@ -290,20 +309,15 @@ class Pi3(nnx.Module):
         keep_all_layers: bool = False,
     ) -> dict[str, Any]:
         """images `[B, N, H, W, 3]` in [0, 1] -> `points`, `local_points`, `conf`, `camera_poses` and
-        `attention_stats` (`block_sparsity`, `skipped_fraction`: arrays `[depth // 2]`, one per global
-        layer). `keep_all_layers` adds the intermediates, batch-major: `enc_patch_tokens [B, N, hw, C]`,
-        `dec_tokens_in [B, N, P, C]`, `dec_hidden [depth, B, N, P, C]`, `dec_out [B, N, P, 2C]`,
-        `{point,conf,camera}_hidden [B, N, P, out]`, `{..}_decoder_block_out [head_depth, B, N, P, dim]`,
-        `point_raw [B, N, H, W, 3]` (channel 2 = log depth), `cam_feat`, `cam_t_raw`, `cam_rot9_raw`."""
+        `attention_stats` (`block_sparsity`, `skipped_fraction`: arrays `[decoder_depth // 2]`, one per
+        global layer). `keep_all_layers` adds the intermediates, batch-major: `enc_patch_tokens
+        [B, N, hw, C]`, `dec_tokens_in [B, N, P, C]`, `dec_hidden [decoder_depth, B, N, P, C]`, `dec_out
+        [B, N, P, 2C]`, `{point,conf,camera}_hidden [B, N, P, out]`, `{..}_decoder_block_out [head depth,
+        B, N, P, dim]`, `point_raw [B, N, H, W, 3]` (channel 2 = log depth), `cam_feat`, `cam_t_raw`,
+        `cam_rot9_raw`."""
         cfg = self.cfg
-        if images.ndim != 5 or images.shape[-1] != 3:
-            raise ValueError(f"images: expected [B, N, H, W, 3], got shape {tuple(images.shape)}")
+        dec = self.aggregate(images, sparse, keep_all_layers)
         b, n, h, w, _ = images.shape
-        if h % cfg.patch_size or w % cfg.patch_size:
-            raise ValueError(f"images: H and W must be multiples of {cfg.patch_size}, got {h}x{w}")
-        grid_hw = (h // cfg.patch_size, w // cfg.patch_size)
-        patches = self.encoder(normalize_images(images.reshape(b * n, h, w, 3), self.dtype))
-        dec = self.decode(patches, n, grid_hw, sparse, keep_all_layers)
         heads = chunked_map(lambda t: self.heads(t, (h, w)), dec["dec_out"], cfg.frames_chunk_size)
 
         def frames_view(t: Array, axis: int = 0) -> Array:
@@ -312,9 +326,8 @@ class Pi3(nnx.Module):
         out: dict[str, Any] = {k: frames_view(heads[k]) for k in ("points", "local_points", "conf", "camera_poses")}
         out["attention_stats"] = dec["attention_stats"]
         if keep_all_layers:
-            out["enc_patch_tokens"] = frames_view(patches)
-            out["dec_tokens_in"] = frames_view(dec["dec_tokens_in"])
-            out["dec_out"] = frames_view(dec["dec_out"])
+            for key in ("enc_patch_tokens", "dec_tokens_in", "dec_out"):
+                out[key] = frames_view(dec[key])
             out["dec_hidden"] = frames_view(dec["dec_hidden"], axis=1)
             for name in ("point", "conf", "camera"):
                 out[f"{name}_hidden"] = frames_view(heads[f"{name}_hidden"])
@@ -325,27 +338,32 @@ class Pi3(nnx.Module):
         return out
 
 
-def standard_outputs(outputs: dict[str, Any], image_hw: tuple[int, int]) -> dict[str, Array]:
-    """π³ outputs -> the model-independent fields of a `Reconstruction` (all `[B, S, ...]`).
+def standard_outputs(outputs: dict[str, Any], image_hw: tuple[int, int]) -> dict[str, Any]:
+    """π³ outputs -> the model-independent fields of a `Reconstruction` (batch-first, `[B, S, ...]`).
 
-    `world_points` = points; `conf_logits` the raw logits `[B, S, H, W]`, `world_points_conf` and
-    `depth_conf` their sigmoid; `depth [B, S, H, W, 1]` the z of the local points; `extrinsic
-    [B, S, 3, 4]` OpenCV world-to-camera (the inverse of π³'s camera-to-world poses); `intrinsic
-    [B, S, 3, 3]` fitted to the local points by `geometry.intrinsics_from_local_points`: per frame,
-    confidence-weighted (sigmoid) linear least squares of the pixel centres `u + 0.5`, `v + 0.5`
-    against `x/z`, `y/z` with the principal point at the image centre.
+    `world_points [B, S, H, W, 3]` = points; `world_points_conf`, `depth_conf` `[B, S, H, W]` = sigmoid
+    of the logits; `depth [B, S, H, W]` = z of the local points; `extrinsic [B, S, 3, 4]` OpenCV
+    world-to-camera, the inverse of π³'s camera-to-world poses; `intrinsic [B, S, 3, 3]` fitted to the
+    local points by `geometry.intrinsics_from_local_points`: per frame, confidence-weighted (sigmoid)
+    linear least squares of the pixel centres `u + 0.5`, `v + 0.5` against `x/z`, `y/z`, principal
+    point fixed at the image centre; `depth_points` = depth unprojected with these cameras.
+    `extras`: `conf_logits [B, S, H, W]` (raw), `local_points`, `camera_poses` (camera-to-world).
     """
     local_points = outputs["local_points"]
     if tuple(local_points.shape[2:4]) != tuple(image_hw):
         raise ValueError(f"image_hw: expected {tuple(local_points.shape[2:4])} (the point maps), got {image_hw}")
     logits = outputs["conf"][..., 0]
     probability = jax.nn.sigmoid(logits)
+    depth = local_points[..., 2]
+    extrinsic = geometry.c2w_to_w2c(outputs["camera_poses"])
+    intrinsic = geometry.intrinsics_from_local_points(local_points, conf=probability)
     return {
         "world_points": outputs["points"],
         "world_points_conf": probability,
-        "conf_logits": logits,
-        "depth": local_points[..., 2:3],
+        "depth": depth,
         "depth_conf": probability,
-        "extrinsic": geometry.c2w_to_w2c(outputs["camera_poses"]),
-        "intrinsic": geometry.intrinsics_from_local_points(local_points, conf=probability),
+        "depth_points": geometry.depth_to_world_points(depth, extrinsic, intrinsic),
+        "extrinsic": extrinsic,
+        "intrinsic": intrinsic,
+        "extras": {"conf_logits": logits, "local_points": local_points, "camera_poses": outputs["camera_poses"]},
     }
