@@ -3,8 +3,8 @@
 Public API: `reconstruct`, `load_model`, `SparseConfig`, `Reconstruction` (and `track`).
 """
 
-from jaxsparse.api import Reconstruction, load_model, reconstruct
+from jaxsparse.api import Reconstruction, Tracks, load_model, reconstruct, track
 from jaxsparse.attention import SparseConfig
 
-__all__ = ["Reconstruction", "SparseConfig", "load_model", "reconstruct"]
+__all__ = ["Reconstruction", "SparseConfig", "Tracks", "load_model", "reconstruct", "track"]
 __version__ = "0.1.0"

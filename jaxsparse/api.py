@@ -82,9 +82,10 @@ def load_model(
 
 
 @functools.lru_cache(maxsize=32)
-def _jitted_forward(graphdef: nnx.GraphDef, sparse: SparseConfig | None, keep_all_layers: bool = False):
-    def forward(state, images):
-        return nnx.merge(graphdef, state)(images, sparse=sparse, keep_all_layers=keep_all_layers)
+def _jitted_forward(graphdef: nnx.GraphDef, sparse: SparseConfig | None, with_queries: bool):
+    def forward(state, images, query_points=None):
+        extra = {"query_points": query_points} if with_queries else {}
+        return nnx.merge(graphdef, state)(images, sparse=sparse, **extra)
 
     return jax.jit(forward)
 
@@ -92,14 +93,17 @@ def _jitted_forward(graphdef: nnx.GraphDef, sparse: SparseConfig | None, keep_al
 _COMPILED: dict[tuple, Any] = {}
 
 
-def compiled_forward(model: nnx.Module, images: Any, sparse: SparseConfig | None = None):
+def compiled_forward(model: nnx.Module, images: Any, sparse: SparseConfig | None = None, query_points: Any = None):
     """(compiled forward, whether it was compiled now) for this model structure, sparsity policy
-    and input shape; kept in a process-wide cache so repeated calls never recompile."""
+    and input shapes; kept in a process-wide cache so repeated calls never recompile. The compiled
+    function takes `(state, images)`, or `(state, images, query_points)` when queries are given."""
     graphdef, state = nnx.split(model)
-    key = (graphdef, sparse, tuple(images.shape), str(images.dtype))
+    queries = None if query_points is None else tuple(query_points.shape)
+    key = (graphdef, sparse, tuple(images.shape), str(images.dtype), queries)
     if key in _COMPILED:
         return _COMPILED[key], False
-    compiled = _jitted_forward(graphdef, sparse).lower(state, images).compile()
+    args = (state, images) if query_points is None else (state, images, query_points)
+    compiled = _jitted_forward(graphdef, sparse, query_points is not None).lower(*args).compile()
     if len(_COMPILED) >= 32:
         _COMPILED.pop(next(iter(_COMPILED)))
     _COMPILED[key] = compiled
@@ -141,6 +145,7 @@ class Reconstruction:
     cdf_threshold: float | None
     extras: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     seconds: float | None = None
+    tracks: Tracks | None = None
 
     @property
     def num_frames(self) -> int:
@@ -173,7 +178,29 @@ class Reconstruction:
             out[f"attention_{key}"] = value
         for key, value in self.extras.items():
             out[key] = value
+        if self.tracks is not None:
+            out.update({f"track_{k}": v for k, v in self.tracks.arrays().items()})
         return out
+
+
+@dataclasses.dataclass
+class Tracks:
+    """Query points tracked through all frames (VGGT track head).
+
+    query_points: `[N, 2]` (x, y) pixels of the first original image, as given.
+    tracks: `[S, N, 2]` (x, y) in pixels of each frame's original image; visibility, confidence:
+    `[S, N]` in [0, 1]. `tracks_preprocessed` are the same points in the preprocessed images.
+    Pixel coordinates put pixel centres at integers, as upstream VGGT.
+    """
+
+    query_points: np.ndarray
+    tracks: np.ndarray
+    visibility: np.ndarray
+    confidence: np.ndarray
+    tracks_preprocessed: np.ndarray
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return dataclasses.asdict(self)
 
 
 def _resolve_model(model: str | nnx.Module, checkpoint: str | os.PathLike | nnx.Module | None) -> nnx.Module:
@@ -197,6 +224,7 @@ def reconstruct(
     backend: str = "auto",
     preprocess: str | None = None,
     sparse_layers: tuple[int, ...] | None = None,
+    query_points: Any = None,
     progress: Callable[[str, float], None] | None = None,
 ) -> Reconstruction:
     """Reconstruct cameras, depth and points of one scene with block-sparse global attention.
@@ -213,6 +241,8 @@ def reconstruct(
     preprocess: None = the model's upstream default ("crop" for VGGT, π³'s "resize"); VGGT also
         "pad"; "none" for arrays already at multiples of 14.
     sparse_layers: indices of the global layers made sparse (None = all, as the paper).
+    query_points: optional `[N, 2]` (x, y) pixels of the first input image (pixel centres at
+        integers) to track through all frames in the same forward pass (VGGT); see `track`.
     progress: called as `progress(stage, seconds)` after "preprocess", "compile" and "run".
     """
     report = progress or (lambda stage, seconds: None)
@@ -231,19 +261,34 @@ def reconstruct(
     if height % patch or width % patch:
         raise ValueError(f"images: preprocessed size {height}x{width} is not a multiple of {patch}")
     batch = jax.numpy.asarray(prepared.images[None])
+    queries = None
+    if query_points is not None:
+        queries = _prepare_queries(module, name, prepared, query_points)
     clock = time.perf_counter()
-    compiled, fresh = compiled_forward(module, batch, sparse)
+    compiled, fresh = compiled_forward(module, batch, sparse, queries)
     report("compile" if fresh else "compile (cached)", time.perf_counter() - clock)
     clock = time.perf_counter()
-    outputs = compiled(nnx.split(module)[1], batch)
+    args = (nnx.split(module)[1], batch) if queries is None else (nnx.split(module)[1], batch, queries)
+    outputs = compiled(*args)
     fields = jax.device_get(_standard_outputs(name, outputs, (height, width)))
     seconds = time.perf_counter() - clock
     report("run", seconds)
     stats = {k: np.asarray(v) for k, v in jax.device_get(outputs["attention_stats"]).items()}
     first = {k: np.asarray(v)[0] for k, v in fields.items() if k != "extras"}
     extras = {k: np.asarray(v)[0] for k, v in fields.get("extras", {}).items()}
+    tracks = None
+    if queries is not None:
+        pre = np.asarray(outputs["track"][0], np.float64)
+        tracks = Tracks(
+            query_points=np.asarray(query_points, np.float64),
+            tracks=prepared.to_original_points(pre, integer_pixel_centers=True),
+            visibility=np.asarray(outputs["vis"][0]),
+            confidence=np.asarray(outputs["conf"][0]),
+            tracks_preprocessed=pre,
+        )
     return Reconstruction(
         model=name,
+        tracks=tracks,
         images=prepared.images,
         preprocessing=prepared,
         attention_stats=stats,
@@ -262,3 +307,49 @@ def _standard_outputs_fn(name: str):
 
 def _standard_outputs(name: str, outputs: dict[str, Any], image_hw: tuple[int, int]) -> dict[str, Any]:
     return _standard_outputs_fn(name)(outputs, image_hw)
+
+
+def _prepare_queries(module: nnx.Module, name: str, prepared: images_lib.Preprocessed, query_points: Any):
+    """Validate (x, y) queries in the first original image and map them into the model's input."""
+    if getattr(module, "track_head", None) is None:
+        raise ValueError(f"query_points: the {name} model has no track head; tracking needs VGGT with one")
+    points = np.asarray(query_points, np.float64)
+    if points.ndim != 2 or points.shape[-1] != 2:
+        raise ValueError(f"query_points: expected shape [N, 2] of (x, y) pixels, got {tuple(points.shape)}")
+    if points.shape[0] == 0:
+        raise ValueError("query_points: the query array is empty (N = 0); pass at least one (x, y) point")
+    if not np.isfinite(points).all():
+        raise ValueError("query_points: contains NaN or infinite coordinates")
+    height, width = (int(v) for v in prepared.original_sizes[0])
+    outside = (points[:, 0] < 0) | (points[:, 0] > width - 1) | (points[:, 1] < 0) | (points[:, 1] > height - 1)
+    if outside.any():
+        first = int(np.argmax(outside))
+        raise ValueError(
+            f"query_points: {int(outside.sum())} point(s) outside the first image ({width}x{height}: x in "
+            f"[0, {width - 1}], y in [0, {height - 1}]), e.g. point {first}: {tuple(points[first])}"
+        )
+    mapped = prepared.to_preprocessed_points(points, frame=0, integer_pixel_centers=True)
+    from jaxsparse.models.track import validate_query_points
+
+    validate_query_points(mapped[None], prepared.image_size_hw, batch=1)
+    return jax.numpy.asarray(mapped[None], jax.numpy.float32)
+
+
+def track(
+    images: Any,
+    query_points: Any,
+    sparsity: float = 0.5,
+    cdf_threshold: float | None = None,
+    model: str | nnx.Module = "vggt",
+    checkpoint: str | os.PathLike | nnx.Module | None = None,
+    backend: str = "auto",
+    preprocess: str | None = None,
+) -> Tracks:
+    """Track `query_points` `[N, 2]` ((x, y) pixels of the first input image) through all frames.
+
+    Same model, sparsity and preprocessing settings as `reconstruct`; to get the reconstruction too
+    from one forward pass, call `reconstruct(..., query_points=...)` and read its `tracks`.
+    """
+    rec = reconstruct(images, sparsity=sparsity, cdf_threshold=cdf_threshold, model=model, checkpoint=checkpoint,
+                      backend=backend, preprocess=preprocess, query_points=query_points)
+    return rec.tracks

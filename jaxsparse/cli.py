@@ -45,6 +45,8 @@ def _add_reconstruct(sub) -> None:
     conf = p.add_mutually_exclusive_group()
     conf.add_argument("--conf-percentile", type=float, default=None, help="drop the lowest P%% confidences")
     conf.add_argument("--conf-threshold", type=float, default=None, help="keep confidence >= T")
+    p.add_argument("--query-points", help="text or .npy file of (x, y) rows in pixels of the first image: "
+                   "track them (VGGT) into OUTDIR/tracks.npz")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     p.add_argument("--seed", type=int, default=0)
 
@@ -63,6 +65,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     for item in args.images:
         if not Path(item).exists():
             raise ValueError(f"images: {item!r} does not exist")
+    queries = _read_query_points(args.query_points) if args.query_points else None
     _enable_compilation_cache()
     print(f"jaxsparse reconstruct: {args.model}, sparsity {args.sparsity}"
           + (f", cdf threshold {args.cdf_threshold}" if args.cdf_threshold is not None else ""), file=sys.stderr)
@@ -79,7 +82,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     _stage("load", time.perf_counter() - clock)
     total = time.perf_counter()
     rec = api.reconstruct(source, sparsity=args.sparsity, cdf_threshold=args.cdf_threshold, model=model,
-                          backend=args.backend, preprocess=args.preprocess, progress=_stage)
+                          backend=args.backend, preprocess=args.preprocess, query_points=queries, progress=_stage)
     clock = time.perf_counter()
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{output.name}.tmp-", dir=output.parent))
@@ -93,6 +96,8 @@ def run_reconstruct(args: argparse.Namespace) -> int:
             cloud, colors = export.select_points(points, conf, rec.images, conf_percentile=args.conf_percentile,
                                                  conf_threshold=args.conf_threshold,
                                                  mask=rec.preprocessing.content_mask())
+        if rec.tracks is not None:
+            export.save_npz(tmp / "tracks.npz", **rec.tracks.arrays())
         if args.ply:
             export.write_ply(tmp / "points.ply", cloud, colors)
         if args.colmap:
@@ -124,6 +129,22 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     }
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def _read_query_points(path: str):
+    import numpy as np
+
+    file = Path(path)
+    if not file.exists():
+        raise ValueError(f"--query-points: {path!r} does not exist")
+    try:
+        points = np.load(file) if file.suffix == ".npy" else np.loadtxt(file, ndmin=2, delimiter=None)
+    except ValueError as exc:
+        raise ValueError(f"--query-points: cannot read {path!r} as x y rows ({exc})") from exc
+    points = np.asarray(points, np.float64)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(f"--query-points: expected rows of two numbers (x y), got an array of shape {points.shape}")
+    return points
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -32,6 +32,7 @@ from jaxsparse.layers import (
     linear,
     normalize_images,
     patch_positions,
+    run_alternating,
     scan_stack,
 )
 from jaxsparse.models.dpt import DPTConfig, DPTHead
@@ -182,66 +183,18 @@ class Aggregator(nnx.Module):
         layout = attn_lib.TokenLayout(frames=s, special=cfg.num_special, patch=gh * gw)
 
         kept = cfg.kept_layers()
-        slot = np.array([kept.index(i) if i in kept else 0 for i in range(cfg.depth)], np.int32)
-        is_kept = np.array([i in kept for i in range(cfg.depth)])
-        buffer = jnp.zeros((len(kept),) + x.shape[:2] + (2 * x.shape[-1],), x.dtype)
-
-        def make_step(sparse_layer: bool):
-            def global_attend(q, k, v):
-                return attn_lib.global_attention(q, k, v, layout, sparse if sparse_layer else None)
-
-            def step(blocks, carry, xs):
-                frame_block, global_block = blocks
-                tokens, kept_buf = carry
-                layer_slot, keep = xs
-                tokens, _ = frame_block(tokens, rope)
-                frame_out = tokens
-                tokens, stats = global_block(tokens, rope, global_attend, group=s)
-                out = jnp.concatenate([frame_out, tokens], axis=-1)
-                current = jax.lax.dynamic_index_in_dim(kept_buf, layer_slot, keepdims=False)
-                kept_buf = jax.lax.dynamic_update_index_in_dim(
-                    kept_buf, jnp.where(keep, out, current), layer_slot, 0
-                )
-                return (tokens, kept_buf), (stats, out if keep_all_layers else None)
-
-            return step
-
-        carry = (x, buffer)
-        stats_parts, all_parts = [], []
-        for start, stop, sparse_layer in _segments(cfg.depth, sparse):
-            carry, (stats, outs) = scan_stack(
-                (self.frame_blocks, self.global_blocks),
-                carry,
-                make_step(sparse_layer),
-                xs=(slot[start:stop], is_kept[start:stop]),
-                start=start,
-                stop=stop,
-            )
-            stats_parts.append(stats)
-            all_parts.append(outs)
-        _, kept_buf = carry
-        stats = jax.tree.map(lambda *a: jnp.concatenate(a), *stats_parts)
+        kept_out, all_out, stats = run_alternating(
+            self.frame_blocks, self.global_blocks, x, rope, layout, sparse, kept, keep_all_layers
+        )
 
         def frames_view(t):
             return t.reshape((b, s) + t.shape[1:])
 
         if keep_all_layers:
-            stacked = jnp.concatenate(all_parts, axis=0)
-            layers = {i: frames_view(stacked[i]) for i in range(cfg.depth)}
+            layers = {i: frames_view(all_out[i]) for i in range(cfg.depth)}
         else:
-            layers = {i: frames_view(kept_buf[j]) for j, i in enumerate(kept)}
+            layers = {i: frames_view(kept_out[j]) for j, i in enumerate(kept)}
         return {"layers": layers, "attention_stats": stats}
-
-
-def _segments(depth: int, sparse: attn_lib.SparseConfig | None) -> list[tuple[int, int, bool]]:
-    """Maximal runs of consecutive global layers with the same dense/sparse mode."""
-    flags = [sparse is not None and sparse.layer_is_sparse(i) for i in range(depth)]
-    runs, start = [], 0
-    for i in range(1, depth + 1):
-        if i == depth or flags[i] != flags[start]:
-            runs.append((start, i, flags[start]))
-            start = i
-    return runs
 
 
 class CameraHead(nnx.Module):
