@@ -6,8 +6,8 @@ import dataclasses
 import functools
 import os
 import time
-from pathlib import Path
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import jax

@@ -24,6 +24,17 @@ Array = jax.Array
 PARAM_DTYPE = jnp.float32
 
 
+def compute_dtype(name: str) -> Any:
+    """Config dtype name -> dtype; "auto" is bfloat16 on GPU/TPU and float32 on CPU."""
+    if name == "auto":
+        accelerated = jax.default_backend() in ("gpu", "cuda", "rocm", "tpu")
+        return jnp.dtype(jnp.bfloat16) if accelerated else jnp.dtype(jnp.float32)
+    try:
+        return jnp.dtype(name)
+    except TypeError as exc:
+        raise ValueError(f"dtype: expected auto, float32, bfloat16, float16 or float64, got {name!r}") from exc
+
+
 def accum_dtype(dtype: Any) -> Any:
     """Dtype for statistics: at least float32, float64 stays float64."""
     return jnp.promote_types(dtype, jnp.float32)

@@ -7,11 +7,11 @@ import json
 
 import numpy as np
 import pytest
+from jaxsparse.convert import convert_checkpoint
 from PIL import Image
 
 import jaxsparse
 from jaxsparse.cli import main as cli_main
-from jaxsparse.convert import convert_checkpoint
 from tests.configs import vggt_config
 from tests.fixtures import fixture_params, resolve_set
 from tests.test_vggt_model import DENSE, TOKENS, assert_close

@@ -47,7 +47,8 @@ def test_vggt_convert_missing_key(tmp_path, vggt_source):
     key = "aggregator.global_blocks.1.attn.qkv.weight"
     partial = {k: v for k, v in tensors.items() if k != key}
     save_file(partial, str(tmp_path / "missing.safetensors"))
-    _convert_expecting(tmp_path, tmp_path / "missing.safetensors", cfg, "not filled", "aggregator.global_blocks.attn.qkv.kernel")
+    target = "aggregator.global_blocks.attn.qkv.kernel"
+    _convert_expecting(tmp_path, tmp_path / "missing.safetensors", cfg, "not filled", target)
 
 
 def test_vggt_convert_unknown_key(tmp_path, vggt_source):

@@ -13,9 +13,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxsparse.convert import convert_file
 
 from jaxsparse import api, models
-from jaxsparse.convert import convert_file
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tests.configs import vggt_config  # noqa: E402

@@ -19,6 +19,7 @@ from flax import nnx
 
 from jaxsparse import models
 from jaxsparse.attention import SparseConfig
+from jaxsparse.layers import compute_dtype
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -114,9 +115,8 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
 
             def forward(st, x, sparse=sparse, part=part):
                 m = nnx.merge(graphdef, st)
-                if part == "aggregator":
-                    return {"attention_stats": m.aggregator(x, sparse)["attention_stats"]} if name == "vggt" \
-                        else m.aggregate(x, sparse)
+                if part == "aggregator":  # encoder + alternating blocks, outputs the heads would read
+                    return m.aggregator(x, sparse) if name == "vggt" else m.aggregate(x, sparse)
                 return m(x, sparse=sparse)
 
             start = time.perf_counter()
@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
                 "model": name,
                 "part": part,
                 "preset": getattr(args, "preset", None) or ("checkpoint" if args.checkpoint else "default"),
-                "dtype": cfg.dtype,
+                "dtype": str(compute_dtype(cfg.dtype)),
                 "frames": args.frames,
                 "height": args.height,
                 "width": args.width,

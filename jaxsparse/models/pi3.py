@@ -27,6 +27,7 @@ from jaxsparse.layers import (
     Rope2D,
     accum_dtype,
     chunked_map,
+    compute_dtype,
     create_stack,
     linear,
     normalize_images,
@@ -72,7 +73,7 @@ class Pi3Config:
     camera_dim: int = 512  # output width of the camera decoder = camera head width
     # encoder, decoder and head decoders; the pixel-shuffle and camera heads run in at least float32
     # (upstream: fp32 even under autocast), float64 in a float64 model
-    dtype: str = "float32"
+    dtype: str = "auto"  # compute dtype: auto = bfloat16 on GPU, float32 on CPU
     frames_chunk_size: int = 8  # frames per chunk in the frame-wise head decoders and heads
 
     def __post_init__(self):
@@ -219,7 +220,7 @@ class Pi3(nnx.Module):
 
     def __init__(self, cfg: Pi3Config, *, rngs: nnx.Rngs):
         self.cfg = cfg
-        dtype = jnp.dtype(cfg.dtype)
+        dtype = compute_dtype(cfg.dtype)
         head_dtype = accum_dtype(dtype)
         self.dtype, self.head_dtype = dtype, head_dtype
         c = cfg.embed_dim

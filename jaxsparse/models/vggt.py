@@ -28,6 +28,7 @@ from jaxsparse.layers import (
     Mlp,
     Rope2D,
     chunked_map,
+    compute_dtype,
     create_stack,
     linear,
     normalize_images,
@@ -68,7 +69,7 @@ class VGGTConfig:
     depth_head: DPTConfig | None = DPTConfig(output_dim=2, activation="exp")
     point_head: DPTConfig | None = DPTConfig(output_dim=4, activation="inv_log")
     track_head: TrackHeadConfig | None = TrackHeadConfig()
-    dtype: str = "float32"  # compute dtype of the aggregator
+    dtype: str = "auto"  # aggregator compute dtype: auto = bfloat16 on GPU, float32 on CPU
     head_dtype: str = "float32"  # upstream runs the heads in float32 even under autocast
     frames_chunk_size: int = 8
 
@@ -142,7 +143,7 @@ class Aggregator(nnx.Module):
 
     def __init__(self, cfg: VGGTConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
-        dtype = jnp.dtype(cfg.dtype)
+        dtype = compute_dtype(cfg.dtype)
         self.dtype = dtype
         self.patch_embed = DinoEncoder(cfg.dino, dtype=dtype, rngs=rngs)
         c = cfg.embed_dim
@@ -253,7 +254,7 @@ class VGGT(nnx.Module):
 
     def __init__(self, cfg: VGGTConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
-        head_dtype = jnp.dtype(cfg.head_dtype)
+        head_dtype = compute_dtype(cfg.head_dtype)
         dim_in = 2 * cfg.embed_dim
         self.aggregator = Aggregator(cfg, rngs=rngs)
         self.camera_head = (
