@@ -9,7 +9,9 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
+from jaxsparse.convert.core import TensorSource
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,3 +58,23 @@ def resolve_set(param) -> Path:
     if isinstance(param, str):
         require(param)  # skips or fails
     return Path(param)
+
+
+class ManifestSource(TensorSource):
+    """A checkpoint made of a manifest's key names and shapes (zero-stride arrays: no memory), for
+    name/shape checks of a full-size model through the converter (`convert_source(dry_run=True)`)."""
+
+    def __init__(self, shapes: dict[str, tuple[int, ...]], name: str = "manifest"):
+        self.path = Path(name)
+        self._shapes = dict(shapes)
+
+    @classmethod
+    def from_manifest(cls, manifest: dict, name: str = "manifest") -> ManifestSource:
+        """From a fixture manifest (`{"keys": [{"key", "shape", ...}, ...]}`)."""
+        return cls({e["key"]: tuple(e["shape"]) for e in manifest["keys"]}, name)
+
+    def keys(self) -> list[str]:
+        return list(self._shapes)
+
+    def get(self, key: str) -> np.ndarray:
+        return np.broadcast_to(np.zeros((), np.float32), self._shapes[key])

@@ -7,27 +7,13 @@ import json
 import numpy as np
 import pytest
 from jaxsparse.convert import ConversionError, convert_file, rule_for
-from jaxsparse.convert.core import Skip, Target, TensorSource, convert_source
+from jaxsparse.convert.core import Skip, Target, convert_source
 from safetensors.numpy import load_file, save_file
 
 from jaxsparse import models
 from jaxsparse.models.pi3 import Pi3Config
 from tests.configs import pi3_config
-from tests.fixtures import fixture_params, require, resolve_set
-
-
-class _ManifestSource(TensorSource):
-    """Tensors of the manifest's shapes, as zero-stride arrays (no memory), for name/shape checks."""
-
-    def __init__(self, shapes: dict[str, tuple[int, ...]], name: str):
-        self.path = name
-        self._shapes = shapes
-
-    def keys(self):
-        return list(self._shapes)
-
-    def get(self, key):
-        return np.broadcast_to(np.zeros((), np.float32), self._shapes[key])
+from tests.fixtures import ManifestSource, fixture_params, require, resolve_set
 
 
 def test_pi3_manifest_maps_every_key():
@@ -37,14 +23,14 @@ def test_pi3_manifest_maps_every_key():
     assert buffers == {"image_mean", "image_std"}
     cfg = Pi3Config()
     rule = rule_for("pi3", cfg)
-    _, report = convert_source("pi3", cfg, _ManifestSource(shapes, "pi3_manifest.json"), rule, progress=None,
+    _, report = convert_source("pi3", cfg, ManifestSource(shapes, "pi3_manifest.json"), rule, progress=None,
                                dry_run=True)
     assert report.mapped == len(shapes) - len(buffers) == manifest["state_dict_entries"] - 2
     assert set(report.skipped) == buffers
     assert report.parameters == manifest["total_parameters"]
     # the buffers are accepted, not required
     without = {k: v for k, v in shapes.items() if k not in buffers}
-    _, report = convert_source("pi3", cfg, _ManifestSource(without, "manifest without buffers"), rule,
+    _, report = convert_source("pi3", cfg, ManifestSource(without, "manifest without buffers"), rule,
                                progress=None, dry_run=True)
     assert report.mapped == len(without) and not report.skipped
 

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from flax import nnx
 from jaxsparse.convert import convert_checkpoint
-from jaxsparse.convert.core import TensorSource, convert_source
+from jaxsparse.convert.core import convert_source
 from jaxsparse.convert.vggt import make_rule
 
 import jaxsparse
 from jaxsparse import models
 from jaxsparse.layers import layer_of, normalize_images, resize_pos_embed
 from tests.configs import vggt_config
-from tests.fixtures import fixture_params, require, resolve_set
+from tests.fixtures import ManifestSource, fixture_params, require, resolve_set
 
 # Tolerance classes of the fixture README (about 10x the upstream fp32-vs-fp64 gap).
 TOKENS = dict(rel_l2=5e-6, max_abs=5e-5)  # aggregator/block outputs, pose_enc, extrinsic
@@ -128,18 +128,6 @@ def test_vggt_batch_of_two_equals_single_runs(vggt_set):
         np.testing.assert_allclose(out[name][1], flipped[name][0], rtol=1e-5, atol=1e-5, err_msg=name)
 
 
-class _ManifestSource(TensorSource):
-    """Tensors of the manifest's shapes, as zero-stride arrays (no memory), for name/shape checks."""
-
-    def __init__(self, manifest):
-        self.path = "vggt_1b_manifest.json"
-        self._shapes = {e["key"]: tuple(e["shape"]) for e in manifest["keys"]}
-
-    def keys(self):
-        return list(self._shapes)
-
-    def get(self, key):
-        return np.broadcast_to(np.zeros((), np.float32), self._shapes[key])
 
 
 def test_vggt_1b_manifest_maps_every_key():
@@ -148,7 +136,7 @@ def test_vggt_1b_manifest_maps_every_key():
     if hasattr(cfg, "track_head"):
         cfg = dataclasses.replace(cfg, track_head=None)
     expected = set(models.flat_shapes(models.abstract_model("vggt", cfg)))
-    source = _ManifestSource(manifest)
+    source = ManifestSource.from_manifest(manifest)
     _, report = convert_source("vggt", cfg, source, make_rule(expected), progress=None, dry_run=True)
     track = {k for k in source.keys() if k.startswith("track_head.")}
     assert set(report.skipped) == track

@@ -19,7 +19,7 @@ from jaxsparse.models import track as track_lib
 from jaxsparse.models.dpt import DPTConfig
 from jaxsparse.models.vggt import VGGTConfig, small_config
 from tests.configs import vggt_config
-from tests.fixtures import fixture_params, require, resolve_set
+from tests.fixtures import ManifestSource, fixture_params, require, resolve_set
 
 # Fixture README tolerances
 TRACK_PX = 5e-3  # track, track_list: max abs in pixels
@@ -113,25 +113,13 @@ def test_track_head_batches_independently(track_set):
 # Converter
 
 
-class _ManifestSource(TensorSource):
-    """Tensors of the manifest's shapes as zero-stride arrays, for name/shape checks only."""
-
-    def __init__(self, manifest):
-        self.path = "vggt_1b_manifest.json"
-        self._shapes = {e["key"]: tuple(e["shape"]) for e in manifest["keys"]}
-
-    def keys(self):
-        return list(self._shapes)
-
-    def get(self, key):
-        return np.broadcast_to(np.zeros((), np.float32), self._shapes[key])
 
 
 def test_track_manifest_maps_every_key():
     manifest = json.loads(require("vggt/vggt_1b_manifest.json").read_text())
     cfg = VGGTConfig()
     assert cfg.track_head is not None  # VGGT-1B has a track head
-    source = _ManifestSource(manifest)
+    source = ManifestSource.from_manifest(manifest)
     _, report = convert_source("vggt", cfg, source, rule_for("vggt", cfg), progress=None, dry_run=True)
     assert report.skipped == {}
     assert report.mapped == len(source.keys()) == manifest["num_keys"] == 1797
