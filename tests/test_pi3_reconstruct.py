@@ -6,11 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from jaxsparse.convert import convert_checkpoint
 from PIL import Image
 
 import jaxsparse
 from jaxsparse.cli import main as cli_main
-from jaxsparse.convert import convert_checkpoint
 from tests.configs import pi3_config
 from tests.fixtures import fixture_params, resolve_set
 
