@@ -7,6 +7,10 @@ Models call `global_attention` / `frame_attention`; they never call kernels dire
 Layouts: q, k, v are `[batch, tokens, heads, head_dim]` (the `jax.nn.dot_product_attention`
 layout); tokens of a global call are in model order, frame-major, each frame being
 `[special tokens | patch tokens]`.
+
+Sparse global attention (paper semantics, the fixtures' `out_ideal`): special queries attend densely
+to all tokens; patch queries attend, in one softmax, to the patch-key blocks selected by
+`predict_block_mask` (blocks of the frame-major patch sequence) plus every special key.
 """
 
 from __future__ import annotations
@@ -15,6 +19,10 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from jaxsparse.kernels import BACKENDS, block_sparse_attention, dense_attention, predict_block_mask
+from jaxsparse.kernels.mask import POOLINGS, BlockMask, check_block_sizes, check_selection_rule
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,6 +33,12 @@ class TokenLayout:
     special: int
     patch: int
 
+    def __post_init__(self):
+        for name in ("frames", "special", "patch"):
+            value = getattr(self, name)
+            if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"TokenLayout: {name} must be a non-negative int, got {value!r}")
+
     @property
     def tokens(self) -> int:
         return self.frames * (self.special + self.patch)
@@ -34,12 +48,21 @@ class TokenLayout:
 class SparseConfig:
     """Sparsity policy of the global attention layers.
 
-    sparsity: rho, fraction of patch key blocks dropped per query block (0 = none).
-    cdf_threshold: tau, keep the largest prefix of score-sorted blocks whose mass is <= tau.
+    sparsity: rho, fraction of patch key blocks dropped per query block (keep `int(nK * (1 - rho))`);
+        0 = no ratio rule. None also means no ratio rule, but then cdf_threshold is required.
+    cdf_threshold: tau, keep the largest prefix of score-sorted blocks whose mass is <= tau + 1e-5.
+        With both rules the larger count wins; every row keeps at least one block.
+    block_q, block_k: query / key block sizes of the mask (patch tokens).
+    pooling: "avg" or "max" pooling of the blocks for scoring.
+    backend: kernel of the patch queries, one of `jaxsparse.kernels.BACKENDS`.
     layers: indices of the global layers that are sparse; None means all of them.
+
+    `sparsity=0` with no cdf_threshold is dense attention (`is_dense`): the platform's best dense
+    kernel, not the sparse machinery at 100%. "Neither rule given" (`sparsity=None` and no
+    cdf_threshold) is an error.
     """
 
-    sparsity: float = 0.0
+    sparsity: float | None = 0.0
     cdf_threshold: float | None = None
     block_q: int = 128
     block_k: int = 64
@@ -47,9 +70,31 @@ class SparseConfig:
     backend: str = "auto"
     layers: tuple[int, ...] | None = None
 
+    def __post_init__(self):
+        check_selection_rule(self.sparsity, self.cdf_threshold, "SparseConfig")
+        check_block_sizes(self.block_q, self.block_k, "SparseConfig")
+        if self.pooling not in POOLINGS:
+            raise ValueError(f"SparseConfig: pooling must be one of {POOLINGS}, got {self.pooling!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"SparseConfig: backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.layers is not None:
+            layers = tuple(self.layers) if isinstance(self.layers, list | tuple) else None
+            if layers is None or not all(
+                isinstance(i, int | np.integer) and not isinstance(i, bool) and i >= 0 for i in layers
+            ):
+                raise ValueError(
+                    f"SparseConfig: layers must be None or a tuple of non-negative ints, got {self.layers!r}"
+                )
+            object.__setattr__(self, "layers", tuple(int(i) for i in layers))
+
     @property
     def is_dense(self) -> bool:
-        return self.sparsity == 0.0 and self.cdf_threshold is None
+        return not self.sparsity and self.cdf_threshold is None
+
+    @property
+    def ratio(self) -> float | None:
+        """rho as `predict_block_mask` takes it: None when the ratio rule is off."""
+        return self.sparsity or None
 
     def layer_is_sparse(self, index: int) -> bool:
         if self.is_dense:
@@ -58,12 +103,54 @@ class SparseConfig:
 
 
 def empty_stats(dtype=jnp.float32) -> dict[str, jax.Array]:
+    """Stats of a dense attention call: nothing skipped."""
     return {"block_sparsity": jnp.zeros((), dtype), "skipped_fraction": jnp.zeros((), dtype)}
 
 
 def frame_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """Dense attention within each sequence of the batch, `[B, T, H, D]` -> `[B, T, H, D]`."""
-    return jax.nn.dot_product_attention(q, k, v)
+    """Dense attention within each sequence of the batch, `[B, T, H, D]` -> `[B, T, H, D]`.
+
+    Uses the platform's best dense kernel, memory-bounded when `B * H * T^2` logits would not fit.
+    """
+    return dense_attention(q, k, v)
+
+
+def split_tokens(x: jax.Array, layout: TokenLayout) -> tuple[jax.Array, jax.Array]:
+    """`[B, T, H, D]` in model order -> (special `[B, F*S, H, D]`, patch `[B, F*P, H, D]`), frame-major."""
+    batch, _, heads, dim = x.shape
+    frames = x.reshape(batch, layout.frames, layout.special + layout.patch, heads, dim)
+    special = frames[:, :, : layout.special].reshape(batch, layout.frames * layout.special, heads, dim)
+    patch = frames[:, :, layout.special :].reshape(batch, layout.frames * layout.patch, heads, dim)
+    return special, patch
+
+
+def merge_tokens(special: jax.Array, patch: jax.Array, layout: TokenLayout) -> jax.Array:
+    """Inverse of `split_tokens`."""
+    batch, _, heads, dim = patch.shape
+    frames = jnp.concatenate(
+        [
+            special.reshape(batch, layout.frames, layout.special, heads, dim),
+            patch.reshape(batch, layout.frames, layout.patch, heads, dim),
+        ],
+        axis=2,
+    )
+    return frames.reshape(batch, layout.tokens, heads, dim)
+
+
+def skipped_fraction(mask: BlockMask, layout: TokenLayout, dtype=jnp.float32) -> jax.Array:
+    """Fraction of the `T x T` query-key token pairs not computed, averaged over batch and heads.
+
+    Computed: every special row (all T keys) and, per patch query, every special key plus the valid
+    tokens of its selected patch-key blocks (a partial last block counts its tokens, not 64).
+    """
+    tokens, special = layout.tokens, layout.frames * layout.special
+    rows = np.minimum(mask.block_q, mask.q_len - mask.block_q * np.arange(mask.num_q_blocks))
+    keys = np.minimum(mask.block_k, mask.k_len - mask.block_k * np.arange(mask.num_k_blocks))
+    patch_pairs = jnp.einsum(
+        "bhqk,q,k->bh", mask.selected.astype(dtype), jnp.asarray(rows, dtype), jnp.asarray(keys, dtype)
+    )
+    computed = special * tokens + mask.q_len * special + patch_pairs
+    return 1 - jnp.mean(computed) / (tokens * tokens)
 
 
 def global_attention(
@@ -73,6 +160,50 @@ def global_attention(
     layout: TokenLayout,
     config: SparseConfig | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Attention over all frames of a sequence. Returns the output and per-call stats."""
-    out = jax.nn.dot_product_attention(q, k, v)
-    return out, empty_stats()
+    """Attention over all frames of a sequence: q, k, v `[B, T, H, D]` -> (out `[B, T, H, D]`, stats).
+
+    config None or dense: the best dense kernel, zero stats. Otherwise sparse (module docstring), with
+    stats `block_sparsity` (1 - mean of the patch-block mask) and `skipped_fraction` (fraction of all
+    T x T query-key pairs not computed; special rows and columns count as computed). Static shapes:
+    works under jit and inside `lax.scan`. Stats are float32 (float64 for float64 inputs).
+    """
+    if q.ndim != 4 or q.shape != k.shape or q.shape != v.shape:
+        raise ValueError(
+            f"global_attention: q, k, v must all be [B, T, H, D] of one shape; got q {q.shape}, "
+            f"k {k.shape}, v {v.shape}"
+        )
+    if q.shape[1] != layout.tokens:
+        raise ValueError(
+            f"global_attention: q has {q.shape[1]} tokens but the layout {layout} has {layout.tokens}"
+        )
+    if config is not None and not isinstance(config, SparseConfig):
+        raise TypeError(
+            f"global_attention: config must be a SparseConfig or None, got {type(config).__name__}"
+        )
+    stats_dtype = jnp.promote_types(q.dtype, jnp.float32)
+    if config is None or config.is_dense or layout.patch == 0:
+        return dense_attention(q, k, v), empty_stats(stats_dtype)
+
+    q_special, q_patch = split_tokens(q, layout)
+    k_special, k_patch = split_tokens(k, layout)
+    v_special, v_patch = split_tokens(v, layout)
+    mask = predict_block_mask(
+        q_patch,
+        k_patch,
+        sparsity=config.ratio,
+        cdf_threshold=config.cdf_threshold,
+        block_q=config.block_q,
+        block_k=config.block_k,
+        pooling=config.pooling,
+    )
+    sinks = {"sink_k": k_special, "sink_v": v_special} if layout.special else {}
+    out_patch = block_sparse_attention(q_patch, k_patch, v_patch, mask, backend=config.backend, **sinks)
+    if layout.special:
+        out_special = dense_attention(q_special, k, v)
+    else:
+        out_special = q_special
+    stats = {
+        "block_sparsity": mask.block_sparsity(stats_dtype),
+        "skipped_fraction": skipped_fraction(mask, layout, stats_dtype),
+    }
+    return merge_tokens(out_special, out_patch, layout), stats

@@ -1,0 +1,416 @@
+"""`jaxsparse bench attention`: dense vs block-sparse attention kernels, as JSON records.
+
+Default sweep (`--suite sweep`): q = k = v random `[1, T, H, D]`, masks from `predict_block_mask` with
+the ratio rule only (`--cdf-threshold` adds the CDF rule), one record per (backend, tokens,
+sparsity). Backends: `dense` (`jax.nn.dot_product_attention`, XLA), `chunked` (this package's
+memory-bounded dense kernel, the dense path `global_attention` takes on CPU), `masked`, `gather`,
+and `pallas` on GPU. `seconds` is the attention call given the mask (median over `--repeats` runs
+of the AOT-compiled function, runs of one token count interleaved round-robin so that load from
+other processes hits every backend alike); `mask_seconds` is the mask prediction alone.
+
+GPU suite (`--suite gpu`): 100 frames x (5 special + 1036 patch) tokens, bf16, the Pallas kernel
+against cuDNN dense attention, with TFLOP/s of the computed blocks, the whole sparse global-attention
+layer (`layer_seconds`), and a correctness check of pallas against masked at 8 frames.
+
+A run whose compiled memory analysis (temp + argument + output) exceeds the free memory is skipped
+with that reason, and so is one whose time, extrapolated as T^2 from the same backend at a smaller
+T, exceeds `--max-seconds` per call. The masked reference, O(T^2) work at every sparsity, runs up to
+`--reference-max-tokens` (16384), which keeps the default CPU sweep near 20 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsparse.attention import SparseConfig, TokenLayout, global_attention, split_tokens
+from jaxsparse.kernels import block_sparse_attention, chunked_attention, predict_block_mask
+
+SWEEP_TOKENS = (4096, 8192, 16384, 32768)
+SWEEP_SPARSITY = (0.5, 0.75, 0.9)
+SWEEP_BACKENDS_CPU = ("dense", "chunked", "masked", "gather")
+SWEEP_BACKENDS_GPU = ("dense", "chunked", "masked", "gather", "pallas")
+BENCH_BACKENDS = ("dense", "chunked", "masked", "gather", "pallas")
+DENSE_BACKENDS = ("dense", "chunked")
+SPARSITY_FREE_COST = ("dense", "chunked", "masked")  # work does not shrink with sparsity
+GPU_LAYOUT = TokenLayout(frames=100, special=5, patch=1036)
+GPU_CHECK_LAYOUT = TokenLayout(frames=8, special=5, patch=1036)
+GPU_CHECK_TOLERANCE = {"float32": 1e-5, "bfloat16": 2e-2}
+SWEEP_REPEATS = 3
+GPU_REPEATS = 10
+
+
+def _comma_list(kind: Callable[[str], Any]) -> Callable[[str], tuple]:
+    def parse(text: str) -> tuple:
+        try:
+            return tuple(kind(item) for item in text.split(",") if item.strip())
+        except ValueError as error:
+            raise argparse.ArgumentTypeError(f"not a comma list of {kind.__name__}: {text!r}") from error
+
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of `jaxsparse bench attention`."""
+    parser.add_argument("--suite", choices=("sweep", "gpu"), default="sweep",
+                        help="sweep: tokens x sparsity x backends (default); gpu: the H100 suite")
+    parser.add_argument("--tokens", type=_comma_list(int), default=SWEEP_TOKENS, help="comma list")
+    parser.add_argument("--heads", type=_comma_list(int), default=(16,), help="comma list")
+    parser.add_argument("--head-dim", type=_comma_list(int), default=(64,), help="comma list")
+    parser.add_argument("--sparsity", type=_comma_list(float), default=SWEEP_SPARSITY,
+                        help="comma list of rho (ratio rule)")
+    parser.add_argument("--cdf-threshold", type=float, default=None, help="tau; default: ratio rule only")
+    parser.add_argument("--backend", type=_comma_list(str), default=None,
+                        help=f"comma list from {BENCH_BACKENDS}; default: all but pallas on CPU")
+    parser.add_argument("--dtype", choices=("float32", "bfloat16", "float16"), default=None,
+                        help="default float32 (sweep), bfloat16 (gpu suite)")
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=None,
+                        help=f"timed runs per record, median reported (default {SWEEP_REPEATS}; "
+                        f"gpu suite {GPU_REPEATS})")
+    parser.add_argument("--max-seconds", type=float, default=120.0,
+                        help="skip a run whose time per call, extrapolated from a smaller T, exceeds this")
+    parser.add_argument("--reference-max-tokens", type=int, default=16384,
+                        help="largest T at which the masked reference runs (O(T^2) work at every sparsity); "
+                        "0 = no limit")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def _available_memory_bytes() -> int | None:
+    """Free memory of the default device: MemAvailable on a CPU host, bytes_limit - in use on a GPU."""
+    device = jax.devices()[0]
+    if device.platform != "cpu":
+        stats = device.memory_stats() or {}
+        if "bytes_limit" in stats:
+            return stats["bytes_limit"] - stats.get("bytes_in_use", 0)
+        return None
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    pages = os.sysconf("SC_AVPHYS_PAGES") if hasattr(os, "sysconf") else None
+    return pages * os.sysconf("SC_PAGE_SIZE") if pages else None
+
+
+def _peak_bytes(compiled) -> int:
+    stats = compiled.memory_analysis()
+    return int(stats.temp_size_in_bytes + stats.argument_size_in_bytes + stats.output_size_in_bytes)
+
+
+def _time_once(call: Callable[[], Any]) -> tuple[float, float]:
+    wall, cpu = time.perf_counter(), time.process_time()
+    jax.block_until_ready(call())
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+@dataclasses.dataclass
+class _Run:
+    """One record being measured: its fields and, unless skipped, the compiled call."""
+
+    record: dict[str, Any]
+    call: Callable[[], Any] | None = None
+    wall: list[float] = dataclasses.field(default_factory=list)
+    cpu: list[float] = dataclasses.field(default_factory=list)
+    layer: _Run | None = None  # gpu suite: the whole sparse global-attention layer of this record
+
+
+def _compile_run(record: dict[str, Any], fn: Callable, args: Sequence, free_bytes: int | None) -> _Run:
+    """AOT-compile `fn(*args)`; skip (with the reason in the record) when it would not fit in memory."""
+    try:
+        compiled = jax.jit(fn).lower(*args).compile()
+    except Exception as error:  # a compile failure is reported per record, not fatal to the sweep
+        return _Run({**record, "skipped": f"compile failed: {type(error).__name__}: {error}"[:500]})
+    record["peak_bytes"] = _peak_bytes(compiled)
+    if free_bytes is not None and record["peak_bytes"] > free_bytes:
+        reason = (f"memory analysis needs {record['peak_bytes'] / 2**30:.1f} GiB "
+                  f"(temp + arguments + output) but only {free_bytes / 2**30:.1f} GiB is free")
+        return _Run({**record, "skipped": reason})
+    return _Run(record, lambda: compiled(*args))
+
+
+def _round_robin(runs: list[_Run], repeats: int, warmup: int = 0) -> None:
+    """Time every runnable run `repeats` times, interleaved, after `warmup` untimed rounds."""
+    for round_index in range(warmup + repeats):
+        for run in runs:
+            if run.call is not None:
+                wall, cpu = _time_once(run.call)
+                if round_index >= warmup:
+                    run.wall.append(wall)
+                    run.cpu.append(cpu)
+
+
+def _median_seconds(call: Callable[[], Any], repeats: int, warmup: int = 0) -> float:
+    for _ in range(warmup):
+        _time_once(call)
+    return statistics.median(_time_once(call)[0] for _ in range(repeats))
+
+
+def _attention_fn(backend: str) -> Callable:
+    if backend == "dense":
+        return lambda q, k, v, mask: jax.nn.dot_product_attention(q, k, v)
+    if backend == "chunked":
+        return lambda q, k, v, mask: chunked_attention(q, k, v)
+    return lambda q, k, v, mask: block_sparse_attention(q, k, v, mask, backend=backend, interpret=False)
+
+
+def _history_key(backend: str, rho: float, heads: int, head_dim: int, dtype) -> tuple:
+    """Runs whose times predict each other: a backend whose work ignores sparsity keeps its slowest."""
+    return backend, None if backend in SPARSITY_FREE_COST else rho, heads, head_dim, jnp.dtype(dtype).name
+
+
+def _extrapolated_seconds(history: dict, key: tuple, tokens: int) -> tuple[float, int] | None:
+    """Seconds at `tokens` extrapolated as T^2 from the largest smaller T measured for `key`."""
+    smaller = [(t, s) for (k, t), s in history.items() if k == key and t < tokens]
+    if not smaller:
+        return None
+    t0, s0 = max(smaller)
+    return s0 * (tokens / t0) ** 2, t0
+
+
+def _sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
+    platform = jax.default_backend()
+    backends = args.backend or (SWEEP_BACKENDS_GPU if platform == "gpu" else SWEEP_BACKENDS_CPU)
+    dtype = jnp.dtype(args.dtype or "float32")
+    records: list[dict[str, Any]] = []
+    history: dict[tuple, float] = {}
+    for heads in args.heads:
+        for head_dim in args.head_dim:
+            for tokens in sorted(args.tokens):
+                point = _sweep_point(args, backends, dtype, tokens, heads, head_dim, history)
+                print(_table(point), file=sys.stderr, flush=True)  # progress; the records go to stdout
+                records += point
+    return records
+
+
+def _sweep_point(args, backends, dtype, tokens, heads, head_dim, history) -> list[dict[str, Any]]:
+    keys = jax.random.split(jax.random.key(args.seed), 3)
+    shape = (args.batch, tokens, heads, head_dim)
+    q, k, v = (jax.random.normal(key, shape, dtype) for key in keys)
+    base = {"tokens": tokens, "heads": heads, "head_dim": head_dim, "batch": args.batch,
+            "dtype": dtype.name, "device": jax.devices()[0].device_kind}
+    sparse_backends = [b for b in backends if b not in DENSE_BACKENDS]
+    masks, mask_seconds, block_sparsity = {}, {}, {}
+    for rho in args.sparsity if sparse_backends else ():
+        predict = jax.jit(lambda q, k, rho=rho: predict_block_mask(
+            q, k, sparsity=rho, cdf_threshold=args.cdf_threshold)).lower(q, k).compile()
+        masks[rho] = predict(q, k)
+        mask_seconds[rho] = _median_seconds(lambda p=predict: p(q, k), args.repeats or SWEEP_REPEATS)
+        block_sparsity[rho] = float(masks[rho].block_sparsity())
+
+    runs = []
+    points = [(b, 0.0) for b in backends if b in DENSE_BACKENDS]
+    points += [(b, rho) for b in sparse_backends for rho in args.sparsity]
+    for backend, rho in points:
+        record = {"backend": backend, **base, "sparsity": rho, "cdf_threshold": None, "seconds": None,
+                  "mask_seconds": None, "peak_bytes": None, "speedup": None, "skipped": None}
+        if backend not in DENSE_BACKENDS:
+            record.update(cdf_threshold=args.cdf_threshold, mask_seconds=mask_seconds[rho],
+                          block_sparsity=block_sparsity[rho])
+        if backend == "pallas" and jax.default_backend() != "gpu":
+            runs.append(_Run({**record, "skipped": "pallas needs a GPU (the interpreter is not benchmarked)"}))
+            continue
+        if backend == "masked" and 0 < args.reference_max_tokens < tokens:
+            reason = (f"masked is the O(T^2) reference at every sparsity; it runs up to "
+                      f"--reference-max-tokens={args.reference_max_tokens}")
+            runs.append(_Run({**record, "skipped": reason}))
+            continue
+        run = _compile_run(record, _attention_fn(backend), (q, k, v, masks.get(rho)), _available_memory_bytes())
+        estimate = _extrapolated_seconds(history, _history_key(backend, rho, heads, head_dim, dtype), tokens)
+        if run.call is not None and estimate is not None and estimate[0] > args.max_seconds:
+            reason = (f"extrapolated {estimate[0]:.3g} s per call (T^2 from T={estimate[1]}) exceeds "
+                      f"--max-seconds={args.max_seconds:g}")
+            run = _Run({**run.record, "skipped": reason})
+        runs.append(run)
+
+    _round_robin(runs, args.repeats or SWEEP_REPEATS)
+    dense_seconds = chunked_seconds = None
+    for run in runs:
+        if run.wall:
+            run.record.update(seconds=statistics.median(run.wall), cpu_seconds=statistics.median(run.cpu),
+                              samples=run.wall)
+            r = run.record
+            key = (_history_key(r["backend"], r["sparsity"], heads, head_dim, dtype), tokens)
+            history[key] = max(history.get(key, 0.0), r["seconds"])
+            if r["backend"] == "dense":
+                dense_seconds = r["seconds"]
+            if r["backend"] == "chunked":
+                chunked_seconds = r["seconds"]
+    for run in runs:
+        seconds = run.record["seconds"]
+        if seconds:
+            run.record["speedup"] = dense_seconds / seconds if dense_seconds else None
+            run.record["speedup_vs_chunked"] = chunked_seconds / seconds if chunked_seconds else None
+    return [run.record for run in runs]
+
+
+def _computed_pairs(mask, layout: TokenLayout) -> int:
+    """Query-key token pairs the patch kernel computes: selected patch-block tokens + all special keys."""
+    rows = np.minimum(mask.block_q, mask.q_len - mask.block_q * np.arange(mask.num_q_blocks))
+    cols = np.minimum(mask.block_k, mask.k_len - mask.block_k * np.arange(mask.num_k_blocks))
+    selected = np.asarray(mask.selected, np.float64)
+    patch_pairs = np.einsum("bhqk,q,k->", selected, rows.astype(np.float64), cols.astype(np.float64))
+    batch, heads = selected.shape[:2]
+    return int(patch_pairs + batch * heads * mask.q_len * layout.frames * layout.special)
+
+
+def _gpu_inputs(layout: TokenLayout, heads: int, head_dim: int, dtype, seed: int):
+    keys = jax.random.split(jax.random.key(seed), 3)
+    return tuple(jax.random.normal(key, (1, layout.tokens, heads, head_dim), dtype) for key in keys)
+
+
+def _gpu_suite(args: argparse.Namespace) -> list[dict[str, Any]]:
+    if jax.default_backend() != "gpu":
+        raise ValueError("bench attention --suite gpu: no GPU visible to jax "
+                         f"(default backend {jax.default_backend()!r})")
+    dtype = jnp.dtype(args.dtype or "bfloat16")
+    heads, head_dim = args.heads[0], args.head_dim[0]
+    layout = GPU_LAYOUT
+    device = jax.devices()[0].device_kind
+    q, k, v = _gpu_inputs(layout, heads, head_dim, dtype, args.seed)
+    base = {"tokens": layout.tokens, "heads": heads, "head_dim": head_dim, "batch": 1, "dtype": dtype.name,
+            "device": device, "layout": dataclasses.asdict(layout)}
+    free = _available_memory_bytes()
+
+    dense_record = {"backend": "cudnn", **base, "sparsity": 0.0, "cdf_threshold": None, "seconds": None,
+                    "mask_seconds": None, "peak_bytes": None, "speedup": None, "skipped": None}
+    dense = _compile_run(dense_record,
+                         lambda q, k, v: jax.nn.dot_product_attention(q, k, v, implementation="cudnn"),
+                         (q, k, v), free)
+    runs = [dense]
+    q_special, q_patch = split_tokens(q, layout)
+    k_special, k_patch = split_tokens(k, layout)
+    v_special, v_patch = split_tokens(v, layout)
+    for rho in args.sparsity:
+        config = SparseConfig(sparsity=rho, cdf_threshold=args.cdf_threshold, backend="pallas")
+        predict = jax.jit(lambda q, k, rho=rho: predict_block_mask(
+            q, k, sparsity=rho, cdf_threshold=args.cdf_threshold)).lower(q_patch, k_patch).compile()
+        mask = predict(q_patch, k_patch)
+        mask_seconds = _median_seconds(lambda p=predict: p(q_patch, k_patch), args.repeats or GPU_REPEATS, warmup=1)
+        record = {"backend": "pallas", **base, "sparsity": rho, "cdf_threshold": args.cdf_threshold,
+                  "seconds": None, "peak_bytes": None, "speedup": None, "mask_seconds": mask_seconds,
+                  "block_sparsity": float(mask.block_sparsity()),
+                  "computed_pairs": _computed_pairs(mask, layout), "skipped": None}
+        kernel = _compile_run(
+            record,
+            lambda q, k, v, m, ks, vs: block_sparse_attention(q, k, v, m, sink_k=ks, sink_v=vs, backend="pallas"),
+            (q_patch, k_patch, v_patch, mask, k_special, v_special), free)
+        layer = _compile_run({}, lambda q, k, v, c=config: global_attention(q, k, v, layout, c)[0], (q, k, v), free)
+        kernel.layer = layer
+        runs += [kernel, layer]
+    _round_robin(runs, args.repeats or GPU_REPEATS, warmup=1)  # warm-up: module loading, cuDNN plans
+
+    records = []
+    flops_per_pair = 4 * heads * head_dim  # QK^T and PV, multiply-add = 2 FLOPs
+    dense_seconds = statistics.median(dense.wall) if dense.wall else None
+    if dense_seconds:
+        dense.record.update(seconds=dense_seconds, samples=dense.wall, speedup=1.0,
+                            tflops=flops_per_pair * layout.tokens**2 / dense_seconds / 1e12)
+    records.append(dense.record)
+    for run in runs[1::2]:
+        record = run.record
+        if run.wall:
+            seconds = statistics.median(run.wall)
+            record.update(seconds=seconds, samples=run.wall,
+                          tflops=flops_per_pair * record["computed_pairs"] / seconds / 1e12,
+                          dense_tflops=dense.record.get("tflops"),
+                          speedup=dense_seconds / seconds if dense_seconds else None)
+            if run.layer.wall:
+                layer_seconds = statistics.median(run.layer.wall)
+                record.update(layer_seconds=layer_seconds,
+                              layer_speedup=dense_seconds / layer_seconds if dense_seconds else None)
+            else:
+                record["layer_skipped"] = run.layer.record.get("skipped")
+        records.append(record)
+    records += _gpu_check(args, heads, head_dim)
+    return records
+
+
+def _gpu_check(args: argparse.Namespace, heads: int, head_dim: int) -> list[dict[str, Any]]:
+    """pallas vs masked (same mask, same inputs) at a smaller T, for fp32 and bf16 inputs."""
+    layout, rho = GPU_CHECK_LAYOUT, 0.75
+    records = []
+    for dtype_name, tolerance in GPU_CHECK_TOLERANCE.items():
+        q, k, v = _gpu_inputs(layout, heads, head_dim, jnp.dtype(dtype_name), args.seed + 1)
+        outputs = {}
+        for backend in ("pallas", "masked"):
+            config = SparseConfig(sparsity=rho, backend=backend)
+            outputs[backend] = jax.jit(lambda q, k, v, c=config: global_attention(q, k, v, layout, c)[0])(q, k, v)
+        error = float(jnp.max(jnp.abs(outputs["pallas"].astype(jnp.float32) - outputs["masked"].astype(jnp.float32))))
+        records.append({"backend": "pallas", "check": "pallas vs masked, global_attention", "tokens": layout.tokens,
+                        "heads": heads, "head_dim": head_dim, "dtype": dtype_name, "sparsity": rho,
+                        "max_abs_error": error, "tolerance": tolerance, "ok": error <= tolerance,
+                        "skipped": None})
+    return records
+
+
+def run(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Run the selected suite; returns one JSON-serialisable record per (backend, tokens, sparsity).
+
+    Raises ValueError for bad arguments (and for `--suite gpu` without a GPU).
+    """
+    unknown = [b for b in (args.backend or ()) if b not in BENCH_BACKENDS]
+    if unknown:
+        raise ValueError(f"bench attention: unknown backend(s) {unknown}; choose from {BENCH_BACKENDS}")
+    bad = [s for s in args.sparsity if not 0 <= s < 1]
+    if bad or (args.repeats is not None and args.repeats < 1) or args.batch < 1:
+        raise ValueError(f"bench attention: need sparsity in [0, 1), --repeats >= 1, --batch >= 1 "
+                         f"(got sparsity {args.sparsity}, repeats {args.repeats}, batch {args.batch})")
+    if args.suite == "gpu":
+        return _gpu_suite(args)
+    return _sweep(args)
+
+
+TABLE_COLUMNS = (  # (title, record key, width, number format)
+    ("backend", "backend", 8, ""),
+    ("tokens", "tokens", 6, "d"),
+    ("rho", "sparsity", 5, ".2f"),
+    ("seconds", "seconds", 8, ".3f"),
+    ("mask_s", "mask_seconds", 7, ".4f"),
+    ("peak_GiB", "peak_gib", 8, ".3f"),
+    ("speedup", "speedup", 8, ".2f"),
+    ("vs_chunk", "speedup_vs_chunked", 8, ".2f"),
+)
+
+
+def _table(records: list[dict[str, Any]]) -> str:
+    """Human-readable summary (the output without --json)."""
+    lines = [" ".join(f"{title:>{width}}" for title, _, width, _ in TABLE_COLUMNS) + "  skipped"]
+    for record in records:
+        row = {**record, "peak_gib": record["peak_bytes"] / 2**30 if record.get("peak_bytes") else None}
+        cells = [
+            f"{'-' if row.get(key) is None else format(row[key], number):>{width}}"
+            for _, key, width, number in TABLE_COLUMNS
+        ]
+        lines.append(" ".join(cells) + "  " + (record.get("skipped") or ""))
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m jaxsparse.benchmarks.attention", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(parser)
+    parser.add_argument("--json", action="store_true", help="print the records as a JSON array")
+    args = parser.parse_args(argv)
+    try:
+        records = run(args)
+    except ValueError as error:
+        parser.error(str(error))
+    print(json.dumps(records, indent=2) if args.json else _table(records))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""Shared input checks and layout helpers of the attention kernels (layout `[B, T, H, D]`)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+
+if TYPE_CHECKING:
+    from jaxsparse.kernels.mask import BlockMask
+
+# Bytes of per-step intermediates (logits, probabilities, gathered K/V) a chunked jnp kernel may
+# hold at once; bounds memory to O(T x block) and keeps the working set near the CPU caches.
+DEFAULT_CHUNK_BYTES = 16 << 20
+
+
+def matmul_precision() -> jax.lax.Precision | None:
+    """Precision of the jnp kernels' matmuls, decided at trace time.
+
+    They are references too, so on accelerators fp32 must not drop to TF32/bf16 (HIGHEST); XLA CPU
+    computes fp32 exactly by default, and HIGHEST there only takes it off its fast matmul path.
+    """
+    return None if jax.default_backend() == "cpu" else jax.lax.Precision.HIGHEST
+
+
+def accumulation_dtype(dtype) -> jnp.dtype:
+    """Softmax statistics and accumulators: at least float32, float64 for float64 inputs."""
+    return jnp.promote_types(dtype, jnp.float32)
+
+
+def check_qkv(q: jax.Array, k: jax.Array, v: jax.Array, where: str) -> None:
+    """q `[B, Tq, H, D]`, k and v `[B, Tk, H, D]`, one floating dtype."""
+    if q.ndim != 4 or k.ndim != 4 or v.ndim != 4:
+        raise ValueError(
+            f"{where}: q, k, v must be [batch, tokens, heads, head_dim]; got q {q.shape}, k {k.shape}, "
+            f"v {v.shape}"
+        )
+    if k.shape != v.shape or q.shape[0] != k.shape[0] or q.shape[2:] != k.shape[2:]:
+        raise ValueError(
+            f"{where}: mismatched shapes: expected q [B, Tq, H, D] and k = v [B, Tk, H, D]; got "
+            f"q {q.shape}, k {k.shape}, v {v.shape}"
+        )
+    if not (q.dtype == k.dtype == v.dtype) or not jnp.issubdtype(q.dtype, jnp.floating):
+        raise ValueError(
+            f"{where}: q, k, v must share one floating dtype; got {q.dtype}, {k.dtype}, {v.dtype}"
+        )
+    if q.shape[1] == 0 or k.shape[1] == 0:
+        raise ValueError(f"{where}: q and k need at least one token; got q {q.shape}, k {k.shape}")
+
+
+def check_sinks(q: jax.Array, sink_k: jax.Array | None, sink_v: jax.Array | None, where: str) -> None:
+    """Sink keys/values `[B, Ts, H, D]` are given together and match q's batch, heads and dtype."""
+    if (sink_k is None) != (sink_v is None):
+        raise ValueError(f"{where}: give sink_k and sink_v together (got only one of them)")
+    if sink_k is None:
+        return
+    if (
+        sink_k.ndim != 4
+        or sink_k.shape != sink_v.shape
+        or sink_k.shape[0] != q.shape[0]
+        or sink_k.shape[2:] != q.shape[2:]
+    ):
+        raise ValueError(
+            f"{where}: sink_k and sink_v must both be [B, Ts, H, D] matching q {q.shape}; got "
+            f"{sink_k.shape} and {sink_v.shape}"
+        )
+    if sink_k.dtype != q.dtype or sink_v.dtype != q.dtype:
+        raise ValueError(f"{where}: sink dtypes {sink_k.dtype}/{sink_v.dtype} differ from q {q.dtype}")
+
+
+def check_mask(mask: BlockMask, q: jax.Array, k: jax.Array, where: str) -> None:
+    """The mask was built for these lengths, this batch and these heads."""
+    batch, q_len, heads, _ = q.shape
+    expected = (batch, heads, -(-q_len // mask.block_q), -(-k.shape[1] // mask.block_k))
+    if mask.q_len != q_len or mask.k_len != k.shape[1] or mask.selected.shape != expected:
+        raise ValueError(
+            f"{where}: mask (q_len={mask.q_len}, k_len={mask.k_len}, map {mask.selected.shape}) does not "
+            f"match q {q.shape} and k {k.shape} (expected map {expected})"
+        )
+
+
+def heads_major(x: jax.Array, length: int) -> jax.Array:
+    """`[B, T, H, D]` -> `[B, H, length, D]`, zero-padding the token axis up to `length`."""
+    x = jnp.pad(x, ((0, 0), (0, length - x.shape[1]), (0, 0), (0, 0)))
+    return x.transpose(0, 2, 1, 3)
+
+
+def chunked_rows(x: jax.Array, num_chunks: int, chunk_rows: int) -> jax.Array:
+    """`[B, T, H, D]` -> `[num_chunks, B, H, chunk_rows, D]`, zero-padding T to the chunk grid."""
+    batch, tokens, heads, dim = x.shape
+    x = jnp.pad(x, ((0, 0), (0, num_chunks * chunk_rows - tokens), (0, 0), (0, 0)))
+    return x.reshape(batch, num_chunks, chunk_rows, heads, dim).transpose(1, 0, 3, 2, 4)
+
+
+def unchunk_rows(x: jax.Array, tokens: int) -> jax.Array:
+    """Inverse of `chunked_rows`: `[num_chunks, B, H, chunk_rows, D]` -> `[B, tokens, H, D]`."""
+    num_chunks, batch, heads, chunk_rows, dim = x.shape
+    x = x.transpose(1, 0, 3, 2, 4).reshape(batch, num_chunks * chunk_rows, heads, dim)
+    return x[:, :tokens]
+
+
+def balanced_chunks(total: int, max_per_chunk: int) -> tuple[int, int]:
+    """(number of chunks, items per chunk) covering `total` items with the least padding."""
+    max_per_chunk = max(1, min(total, max_per_chunk))
+    num_chunks = -(-total // max_per_chunk)
+    return num_chunks, -(-total // num_chunks)
+
+
+def finite(m: jax.Array) -> jax.Array:
+    """A running row maximum with -inf (no key seen yet) mapped to 0, so `exp(x - m)` is never NaN."""
+    return jnp.where(jnp.isneginf(m), jnp.zeros_like(m), m)
+
+
+def safe_divide(acc: jax.Array, denom: jax.Array) -> jax.Array:
+    """`acc / denom[..., None]`; rows that saw no key (denom 0, acc 0) give 0, not NaN."""
+    return acc / jnp.where(denom == 0, jnp.ones_like(denom), denom)[..., None]

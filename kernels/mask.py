@@ -1,0 +1,238 @@
+"""Block-mask prediction for block-sparse attention (sparse-VGGT selection rule).
+
+Layout: q is `[B, Tq, H, D]`, k is `[B, Tk, H, D]` (the `jax.nn.dot_product_attention` layout).
+Queries are grouped into `nQ = ceil(Tq / block_q)` blocks and keys into `nK = ceil(Tk / block_k)`
+blocks; a partial last block is pooled over its valid tokens only.
+
+Selection per (batch, head, query block) row, following the reference implementation:
+`A = softmax_j(pool(q)_i . pool(k)_j / sqrt(D))`, blocks sorted by `A` descending, and the first
+`n = max(#{m : cdf_m <= tau + 1e-5}, int(nK * (1 - rho)))` of them kept, at least one. The ratio
+count is evaluated on the host in Python floats (binary64), exactly like the reference.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxsparse.kernels.common import matmul_precision
+
+CDF_EPS = 1e-5
+POOLINGS = ("avg", "max")
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["selected", "indices", "counts", "pooled_prob"],
+    meta_fields=["block_q", "block_k", "q_len", "k_len", "min_count"],
+)
+@dataclasses.dataclass(frozen=True)
+class BlockMask:
+    """Which key blocks each query block attends to, in two equivalent forms.
+
+    selected: bool `[B, H, nQ, nK]`, the dense block map.
+    indices: int32 `[B, H, nQ, cap]`, per row the selected key-block indices in ascending order;
+        slots at and after `counts` repeat the row's last selected index (never read as data).
+    counts: int32 `[B, H, nQ]`, number of selected blocks per row (`<= cap`).
+    pooled_prob: `[B, H, nQ, nK]` softmax of pooled scores (None for masks built from a map).
+    Static: block sizes, the unblocked lengths `q_len`/`k_len`, and `min_count`, a lower bound of
+    every count known at trace time (`cap` is the upper bound).
+    """
+
+    selected: jax.Array
+    indices: jax.Array
+    counts: jax.Array
+    pooled_prob: jax.Array | None
+    block_q: int
+    block_k: int
+    q_len: int
+    k_len: int
+    min_count: int
+
+    @property
+    def num_q_blocks(self) -> int:
+        return self.selected.shape[2]
+
+    @property
+    def num_k_blocks(self) -> int:
+        return self.selected.shape[3]
+
+    @property
+    def cap(self) -> int:
+        """Static upper bound of the per-row count (length of the `indices` rows)."""
+        return self.indices.shape[3]
+
+    def block_sparsity(self, dtype=jnp.float32) -> jax.Array:
+        """1 - mean of the block map (blocks, not tokens), as (#unselected / #blocks): one rounding."""
+        unselected = jnp.sum(jnp.logical_not(self.selected), dtype=jnp.int32)
+        # The barrier stops XLA from turning the division into a multiplication by 1/size (1 ulp off).
+        return unselected.astype(dtype) / jax.lax.optimization_barrier(jnp.asarray(self.selected.size, dtype))
+
+
+def ratio_block_count(num_blocks: int, sparsity: float) -> int:
+    """`int(nK * (1 - rho))` in binary64, as the reference computes it (e.g. 10 blocks, 0.9 -> 0)."""
+    return int(num_blocks * (1 - sparsity))
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_selection_rule(sparsity: float | None, cdf_threshold: float | None, where: str) -> None:
+    """Raise ValueError naming the argument when (rho, tau) is not a valid selection rule."""
+    if sparsity is None and cdf_threshold is None:
+        raise ValueError(
+            f"{where}: neither sparsity (rho) nor cdf_threshold (tau) was given; at least one of them "
+            "must select the blocks"
+        )
+    if sparsity is not None and not (_is_real(sparsity) and 0 <= sparsity < 1):
+        raise ValueError(f"{where}: sparsity must be a float in [0, 1), got {sparsity!r}")
+    if cdf_threshold is not None and not (_is_real(cdf_threshold) and 0 < cdf_threshold <= 1):
+        raise ValueError(f"{where}: cdf_threshold must be a float in (0, 1] or None, got {cdf_threshold!r}")
+
+
+def check_block_sizes(block_q: int, block_k: int, where: str) -> None:
+    """Raise ValueError unless both block sizes are positive ints."""
+    for name, value in (("block_q", block_q), ("block_k", block_k)):
+        if not isinstance(value, int | np.integer) or isinstance(value, bool) or value <= 0:
+            raise ValueError(f"{where}: {name} must be a positive int, got {value!r}")
+
+
+def pool_blocks(x: jax.Array, block: int, pooling: str = "avg") -> jax.Array:
+    """Pool `[B, T, H, D]` over token blocks -> `[B, H, ceil(T / block), D]` in >= float32.
+
+    `avg` divides by the number of valid tokens of each block (a partial last block is not diluted by
+    padding); `max` takes the per-channel maximum over the valid tokens.
+    """
+    batch, tokens, heads, dim = x.shape
+    num_blocks = -(-tokens // block)
+    pad = num_blocks * block - tokens
+    x = x.astype(jnp.promote_types(x.dtype, jnp.float32))
+    if pooling == "avg":
+        x = jnp.pad(x, ((0, 0), (0, pad), (0, 0), (0, 0)))
+        valid = np.minimum(block, tokens - block * np.arange(num_blocks)).astype(np.float64)
+        pooled = x.reshape(batch, num_blocks, block, heads, dim).sum(axis=2)
+        pooled = pooled / jnp.asarray(valid, x.dtype)[None, :, None, None]
+    elif pooling == "max":
+        x = jnp.pad(x, ((0, 0), (0, pad), (0, 0), (0, 0)), constant_values=-jnp.inf)
+        pooled = x.reshape(batch, num_blocks, block, heads, dim).max(axis=2)
+    else:
+        raise ValueError(f"pool_blocks: pooling must be one of {POOLINGS}, got {pooling!r}")
+    return pooled.transpose(0, 2, 1, 3)
+
+
+def compact_indices(selected: jax.Array, counts: jax.Array, cap: int) -> jax.Array:
+    """Ascending indices of the True entries of each row of `selected` `[..., nK]` -> `[..., cap]` int32.
+
+    Slots at and after the row's count repeat its last selected index (0 for an empty row).
+    `counts` must be the number of True entries per row, at most `cap`.
+    """
+    block = jnp.broadcast_to(jnp.arange(selected.shape[-1], dtype=jnp.int32), selected.shape)
+    # Each selected block goes to slot (number of selected blocks before it); the others are dropped.
+    slot = jnp.where(selected, jnp.cumsum(selected, axis=-1, dtype=jnp.int32) - 1, cap)
+    empty = jnp.zeros(selected.shape[:-1] + (cap,), jnp.int32)
+    indices = jnp.put_along_axis(empty, slot, block, axis=-1, inplace=False, mode="drop")
+    last = jnp.take_along_axis(indices, jnp.maximum(counts - 1, 0)[..., None], axis=-1)
+    return jnp.where(jnp.arange(cap, dtype=jnp.int32) < counts[..., None], indices, last)
+
+
+@functools.partial(
+    jax.jit, static_argnames=("sparsity", "cdf_threshold", "block_q", "block_k", "pooling")
+)
+def predict_block_mask(
+    q: jax.Array,
+    k: jax.Array,
+    *,
+    sparsity: float | None = None,
+    cdf_threshold: float | None = None,
+    block_q: int = 128,
+    block_k: int = 64,
+    pooling: str = "avg",
+) -> BlockMask:
+    """Predict the block mask of `q` `[B, Tq, H, D]` against `k` `[B, Tk, H, D]`.
+
+    sparsity: rho, the ratio rule keeps `int(nK * (1 - rho))` blocks per row; None = not used.
+    cdf_threshold: tau, the CDF rule keeps the largest prefix of score-sorted blocks whose cumulative
+        probability is <= tau + 1e-5; None = not used. With both, the larger count wins; with neither,
+        ValueError. Every row keeps at least one block.
+    Runs under jit with static shapes: the count bound `cap` is `max(int(nK(1-rho)), 1)` for the ratio
+    rule alone (every row has exactly that count) and `nK` whenever the CDF rule is used.
+    """
+    where = "predict_block_mask"
+    check_selection_rule(sparsity, cdf_threshold, where)
+    check_block_sizes(block_q, block_k, where)
+    if pooling not in POOLINGS:
+        raise ValueError(f"{where}: pooling must be one of {POOLINGS}, got {pooling!r}")
+    if q.ndim != 4 or k.ndim != 4 or q.shape[0] != k.shape[0] or q.shape[2:] != k.shape[2:]:
+        raise ValueError(
+            f"{where}: q and k must be [B, T, H, D] with equal B, H, D; got q {q.shape} and k {k.shape}"
+        )
+    if q.shape[1] == 0 or k.shape[1] == 0:
+        raise ValueError(f"{where}: q and k need at least one token; got q {q.shape} and k {k.shape}")
+
+    head_dim = q.shape[-1]
+    pooled_q = pool_blocks(q, block_q, pooling)  # [B, H, nQ, D]
+    pooled_k = pool_blocks(k, block_k, pooling)  # [B, H, nK, D]
+    num_k_blocks = pooled_k.shape[2]
+    scores = jnp.einsum("bhqd,bhkd->bhqk", pooled_q, pooled_k, precision=matmul_precision())
+    scores = scores / math.sqrt(head_dim)
+    prob = jax.nn.softmax(scores, axis=-1)
+
+    ratio_count = 0 if sparsity is None else ratio_block_count(num_k_blocks, sparsity)
+    min_count = max(ratio_count, 1)
+    # top_k orders ties by lower index first; the ratio rule alone only needs the first min_count.
+    cap = num_k_blocks if cdf_threshold is not None else min_count
+    sorted_prob, order = jax.lax.top_k(prob, cap)
+    if cdf_threshold is None:
+        counts = jnp.full(prob.shape[:3], min_count, jnp.int32)
+    else:
+        cdf = jnp.cumsum(sorted_prob, axis=-1)
+        cdf_counts = jnp.sum(cdf <= cdf_threshold + CDF_EPS, axis=-1, dtype=jnp.int32)
+        counts = jnp.maximum(cdf_counts, min_count)
+
+    kept_in_order = jnp.arange(cap, dtype=jnp.int32) < counts[..., None]
+    selected = jnp.put_along_axis(
+        jnp.zeros(prob.shape, bool), order, kept_in_order, axis=-1, inplace=False
+    )
+    return BlockMask(
+        selected=selected,
+        indices=compact_indices(selected, counts, cap),
+        counts=counts,
+        pooled_prob=prob,
+        block_q=block_q,
+        block_k=block_k,
+        q_len=q.shape[1],
+        k_len=k.shape[1],
+        min_count=min_count,
+    )
+
+
+def block_mask_from_selected(
+    selected: jax.Array, *, q_len: int, k_len: int, block_q: int = 128, block_k: int = 64
+) -> BlockMask:
+    """A `BlockMask` from any bool block map `[B, H, nQ, nK]` (rows may be empty: they output 0)."""
+    where = "block_mask_from_selected"
+    check_block_sizes(block_q, block_k, where)
+    expected = (-(-q_len // block_q), -(-k_len // block_k))
+    if selected.ndim != 4 or selected.shape[2:] != expected:
+        raise ValueError(
+            f"{where}: selected must be [B, H, {expected[0]}, {expected[1]}] for q_len={q_len}, "
+            f"k_len={k_len}, blocks {block_q}x{block_k}; got {selected.shape}"
+        )
+    selected = selected.astype(bool)
+    counts = jnp.sum(selected, axis=-1, dtype=jnp.int32)
+    return BlockMask(
+        selected=selected,
+        indices=compact_indices(selected, counts, expected[1]),
+        counts=counts,
+        pooled_prob=None,
+        block_q=block_q,
+        block_k=block_k,
+        q_len=q_len,
+        k_len=k_len,
+        min_count=0,
+    )
