@@ -13,6 +13,8 @@ from pathlib import Path
 
 from jaxsparse import models
 
+OUTPUT_ENTRIES = {"reconstruction.npz", "points.ply", "colmap", "tracks.npz"}
+
 
 def _enable_compilation_cache() -> None:
     import jax
@@ -58,8 +60,14 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     from jaxsparse.attention import SparseConfig
 
     output = Path(args.output)
-    if output.exists() and any(output.iterdir()) and not args.overwrite:
-        raise ValueError(f"--output: {str(output)!r} exists and is not empty (pass --overwrite)")
+    if output.exists() and (not output.is_dir() or any(output.iterdir())):
+        if not args.overwrite:
+            raise ValueError(f"--output: {str(output)!r} exists and is not empty (pass --overwrite)")
+        foreign = sorted(p.name for p in output.iterdir() if p.name not in OUTPUT_ENTRIES) if output.is_dir() else [""]
+        if foreign:
+            raise ValueError(
+                f"--output: {str(output)!r} holds files jaxsparse did not write ({foreign[:5]}); refusing to replace it"
+            )
     SparseConfig(sparsity=args.sparsity, cdf_threshold=args.cdf_threshold, backend=args.backend)
     source = args.images[0] if len(args.images) == 1 and Path(args.images[0]).is_dir() else args.images
     for item in args.images:
