@@ -87,3 +87,21 @@ def test_vggt_convert_cli_reports_error_without_traceback(tmp_path, capsys):
     assert code == 2
     assert err.startswith("error: ") and "Traceback" not in err
     assert not (tmp_path / "o").exists()
+
+
+def test_vggt_convert_cli_with_config_file(tmp_path, vggt_source, capsys):
+    path, cfg, _ = vggt_source
+    import json
+
+    import jaxsparse
+
+    (tmp_path / "arch.json").write_text(json.dumps(cfg.to_dict()))
+    out = tmp_path / "ckpt"
+    code = convert_main(["--model", "vggt", "--input", str(path / "model.safetensors"), "--output", str(out),
+                         "--config", str(tmp_path / "arch.json")])
+    assert code == 0, capsys.readouterr().err
+    assert "skipped" in capsys.readouterr().out  # track head keys, reported with their reason
+    assert jaxsparse.load_model(out).cfg == cfg
+    code = convert_main(["--model", "vggt", "--input", str(path / "model.safetensors"), "--output", str(out),
+                         "--config", str(tmp_path / "arch.json")])
+    assert code == 2 and "already exists" in capsys.readouterr().err
