@@ -27,14 +27,15 @@ def test_pi3_reconstruct_dense_matches_upstream(pi3_ckpt):
     io, ckpt = pi3_ckpt
     frames = io["images"][0].transpose(0, 2, 3, 1)
     rec = jaxsparse.reconstruct(frames, sparsity=0, preprocess="none", checkpoint=ckpt, model="pi3")
-    points = io["points"][0]
-    scale = np.abs(points).max()
-    assert np.linalg.norm(rec.world_points - points) / np.linalg.norm(points) <= 1e-5
-    assert np.abs(rec.world_points - points).max() <= 1e-5 * scale
     logits = io["conf"][0, ..., 0]
-    np.testing.assert_allclose(rec.extras["conf_logits"], logits, rtol=1e-4, atol=1e-4 * np.abs(logits).max())
-    np.testing.assert_allclose(rec.world_points_conf, 1 / (1 + np.exp(-logits)), atol=1e-5)
-    np.testing.assert_allclose(rec.depth, io["local_points"][0, ..., 2], rtol=1e-4, atol=1e-5)
+    for name, got, ref in (("world_points", rec.world_points, io["points"][0]),
+                           ("conf_logits", rec.extras["conf_logits"], logits),
+                           ("depth", rec.depth, io["local_points"][0, ..., 2])):
+        # fixture README tolerances: rel L2 <= 1e-5 and max abs <= 1e-5 * max|ref|
+        assert np.linalg.norm(got - ref) / np.linalg.norm(ref) <= 1e-5, name
+        assert np.abs(got - ref).max() <= 1e-5 * np.abs(ref).max(), name
+    own_logits = rec.extras["conf_logits"].astype(np.float64)
+    np.testing.assert_allclose(rec.world_points_conf, 1 / (1 + np.exp(-own_logits)), atol=1e-6)
     c2w = io["camera_poses"][0]
     w2c = np.linalg.inv(c2w)[:, :3]
     np.testing.assert_allclose(rec.extrinsic, w2c, atol=1e-4 * max(1.0, np.abs(w2c).max()))

@@ -11,6 +11,7 @@ import jaxsparse
 from jaxsparse.cli import main as cli_main
 from tests.configs import vggt_config
 from tests.fixtures import fixture_params, resolve_set
+from tests.test_vggt_model import DENSE, assert_close
 
 
 @pytest.fixture(scope="module", params=fixture_params("vggt"))
@@ -32,7 +33,7 @@ def test_track_api_matches_upstream_and_shares_the_forward(tracked):
     np.testing.assert_allclose(tracks.confidence, io["conf"][0], atol=2e-3, rtol=0)
     rec = jaxsparse.reconstruct(frames, sparsity=0, model=model, preprocess="none", query_points=io["query_points"])
     np.testing.assert_allclose(rec.tracks.tracks, tracks.tracks, atol=1e-5)
-    np.testing.assert_allclose(rec.depth, io["depth"][0, ..., 0], rtol=1e-4, atol=1e-4)
+    assert_close("depth", rec.depth, io["depth"][0, ..., 0], **DENSE)
 
 
 def test_track_maps_queries_through_preprocessing(tracked):

@@ -16,7 +16,7 @@ from jaxsparse.convert.vggt import make_rule
 
 import jaxsparse
 from jaxsparse import models
-from jaxsparse.layers import layer_of, normalize_images, resize_pos_embed
+from jaxsparse.layers import layer_of, normalize_images, resize_pos_embed, run_blocks
 from tests.configs import vggt_config
 from tests.fixtures import ManifestSource, fixture_params, require, resolve_set
 
@@ -77,7 +77,7 @@ def test_vggt_intermediates_match_upstream(vggt_set):
     grid = (h // 14, w // 14)
     pos = resize_pos_embed(dino.pos_embed[...], grid, (h, w))
     assert_close("dino_interp_pos_embed", pos, io["dino_interp_pos_embed"], **TOKENS)
-    prenorm = jax.jit(lambda x: __import__("jaxsparse").layers.run_blocks(dino.blocks, x))(tokens)
+    prenorm = jax.jit(lambda x: run_blocks(dino.blocks, x))(tokens)
     assert_close("dino_x_prenorm", prenorm, io["dino_x_prenorm"], **TOKENS)
     assert_close("dino_x_norm_patchtokens", jax.jit(dino)(normalized), io["dino_x_norm_patchtokens"], **TOKENS)
     assert_close("agg_tokens_in", jax.jit(agg.tokens_in)(images), io["agg_tokens_in"], **TOKENS)

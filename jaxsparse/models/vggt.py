@@ -34,7 +34,7 @@ from jaxsparse.layers import (
     normalize_images,
     patch_positions,
     run_alternating,
-    scan_stack,
+    run_blocks,
 )
 from jaxsparse.models.dpt import DPTConfig, DPTHead
 from jaxsparse.models.track import TrackHead, TrackHeadConfig, validate_query_points
@@ -227,21 +227,13 @@ class CameraHead(nnx.Module):
             shift, scale, gate = jnp.split(self.pose_modulation(jax.nn.silu(
                 self.embed_pose(jnp.where(first, empty, pred)))), 3, axis=-1)
             modulated = gate * (normed * (1 + scale) + shift) + tokens
-            trunk_out = _run_trunk(self.trunk, modulated)
+            trunk_out = run_blocks(self.trunk, modulated)
             pred = pred + self.pose_branch(self.trunk_norm(trunk_out))
             return pred, activate_pose(pred)
 
         first = np.arange(self.cfg.iterations) == 0
         _, encodings = jax.lax.scan(iteration, jnp.zeros_like(empty), first)
         return encodings
-
-
-def _run_trunk(stack: nnx.Module, x: Array) -> Array:
-    def step(block, h, _):
-        h, _ = block(h)
-        return h, None
-
-    return scan_stack(stack, x, step)[0]
 
 
 def activate_pose(enc: Array) -> Array:
