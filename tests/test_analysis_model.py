@@ -79,25 +79,36 @@ def test_analysis_capture_inside_the_jitted_forward(model, images):
     assert got["correspondences"]["weight"].shape == (2, 1, 2, FRAMES, 3)
     assert got["attention_map"].shape == (2, 1, 9, 9)
 
-    # recompute layer 2 (slot 0) and layer 0 (slot 1) by hand from the model's own blocks
-    agg = model.aggregator
+    # recompute layer 2 (slot 0) and layer 0 (slot 1) by hand from the model's own blocks, in one jitted
+    # program (op by op it compiled some 200 small programs)
     cfg = model.cfg
-    rope = layers.Rope2D.create(layers.patch_positions(4, 4, cfg.num_special), cfg.embed_dim // cfg.num_heads,
-                                cfg.rope_freq, jnp.float32)
     layout = TokenLayout(FRAMES, cfg.num_special, 16, 4, 4)
     c = cfg.embed_dim
-    entering = {0: agg.tokens_in(images), 2: out["aggregator_outputs"][1][0, ..., c:]}
-    for slot, index in enumerate((2, 0)):
-        frame_out, _ = layers.layer_of(agg.frame_blocks, index)(entering[index], rope)
-        block = layers.layer_of(agg.global_blocks, index)
-        q, k, v = block.attn.project_qkv(block.norm1(frame_out), rope)
-        q, k, v = (a.reshape(1, layout.tokens, *a.shape[2:]) for a in (q, k, v))
-        regions = region_statistics(q, k, layout)
-        for name, value in regions.items():
+    graphdef, state = nnx.split(model)
+
+    @jax.jit
+    def by_hand(state, images, second_round):
+        agg = nnx.merge(graphdef, state).aggregator
+        rope = layers.Rope2D.create(layers.patch_positions(4, 4, cfg.num_special), cfg.embed_dim // cfg.num_heads,
+                                    cfg.rope_freq, jnp.float32)
+        entering = {0: agg.tokens_in(images), 2: second_round}
+        results = []
+        for index in (2, 0):
+            frame_out, _ = layers.layer_of(agg.frame_blocks, index)(entering[index], rope)
+            block = layers.layer_of(agg.global_blocks, index)
+            q, k, v = block.attn.project_qkv(block.norm1(frame_out), rope)
+            q, k, v = (a.reshape(1, layout.tokens, *a.shape[2:]) for a in (q, k, v))
+            results.append({"regions": region_statistics(q, k, layout),
+                            "mass": block_attention_mass(q, k, layout, block_q=16, block_k=8, chunk=16),
+                            "quality": mask_quality(q, k, v, layout, quality, chunk=16)})
+        return results
+
+    hand = jax.device_get(by_hand(state, images, out["aggregator_outputs"][1][0, ..., c:]))
+    for slot, reference in enumerate(hand):
+        for name, value in reference["regions"].items():
             np.testing.assert_allclose(got["regions"][name][slot], value, atol=2e-6, err_msg=name)
-        mass = block_attention_mass(q, k, layout, block_q=16, block_k=8, chunk=16)
-        np.testing.assert_allclose(got["mass"][slot], mass, atol=2e-6)
-        quality_here = mask_quality(q, k, v, layout, quality, chunk=16)
+        np.testing.assert_allclose(got["mass"][slot], reference["mass"], atol=2e-6)
+        quality_here = reference["quality"]
         np.testing.assert_allclose(got["quality"]["recall"][slot, 0], quality_here["recall"], atol=2e-6)
         np.testing.assert_allclose(got["quality"]["output_rel_l2"][slot, 0], quality_here["output_rel_l2"],
                                    atol=2e-5)
