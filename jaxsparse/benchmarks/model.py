@@ -39,6 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--part", default="full", choices=("full", "aggregator", "both"),
                         help="time the whole forward, the encoder+aggregator alone, or both")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--breakdown", action="store_true",
+                        help="per-component seconds and share of the whole forward (vggt, pi3): one record per "
+                        "sparsity, see jaxsparse.benchmarks.breakdown")
 
 
 def flop_layout(name: str, cfg: Any) -> tuple[int, int, int]:
@@ -102,6 +105,14 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
         except ValueError as exc:
             raise ValueError(f"--sparsity / --cdf-threshold: {exc}") from exc
     name = args.model
+    if getattr(args, "breakdown", False):
+        from jaxsparse.benchmarks import breakdown
+
+        if name not in breakdown.MODELS:
+            raise ValueError(f"--breakdown: the stages are defined for {', '.join(breakdown.MODELS)}, "
+                             f"got --model {name}")
+        if args.part != "full":
+            raise ValueError(f"--breakdown: breaks down the whole forward; drop --part {args.part}")
     if args.checkpoint:
         model = load_model(args.checkpoint, model=name, dtype=args.dtype)
     else:
@@ -114,6 +125,8 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
     images = jax.random.uniform(jax.random.key(args.seed), (1, args.frames, args.height, args.width, 3), jnp.float32)
     tokens_per_frame = (args.height // patch) * (args.width // patch)
     layout = flop_layout(name, cfg) if name in ("vggt", "pi3") else None  # other models: no FLOP model
+    if getattr(args, "breakdown", False):
+        return _breakdown_records(args, model, images, rhos)
     graphdef, state = nnx.split(model)
     parts = ("full", "aggregator") if args.part == "both" else (args.part,)
     records: list[dict[str, Any]] = []
@@ -164,6 +177,31 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
                 f"[bench model] {name} {part} rho={rho} {seconds:.2f} s (compile {compile_seconds:.1f} s)",
                 file=sys.stderr,
             )
+    return records
+
+
+def _breakdown_records(args: argparse.Namespace, model: Any, images: jax.Array, rhos: list) -> list[dict[str, Any]]:
+    from jaxsparse.api import sparse_config
+    from jaxsparse.benchmarks import breakdown
+
+    records = []
+    for rho in rhos:
+        sparse = sparse_config(rho, args.cdf_threshold, args.backend)
+        record = breakdown.breakdown(model, images, sparse, repeats=args.repeats)
+        records.append({
+            "model": args.model,
+            "preset": args.preset or ("checkpoint" if args.checkpoint else "default"),
+            "dtype": str(compute_dtype(model.cfg.dtype)),
+            "frames": args.frames,
+            "height": args.height,
+            "width": args.width,
+            "tokens": model.token_count(args.frames, (args.height, args.width)),
+            "sparsity": rho,
+            "cdf_threshold": args.cdf_threshold,
+            "backend": "dense" if sparse is None else args.backend,
+            **record,
+        })
+        print(f"[bench model --breakdown] {args.model} rho={rho}\n{breakdown.table(record)}", file=sys.stderr)
     return records
 
 
