@@ -23,7 +23,7 @@ TINY_VGGT = VGGTConfig(
     embed_dim=64, depth=2, num_heads=1, dino=DinoConfig(embed_dim=64, depth=1, num_heads=1),
     camera=CameraHeadConfig(trunk_depth=1, num_heads=1, mlp_ratio=1.0, iterations=2),
     depth_head=DPTConfig(output_dim=2, activation="exp", **TINY_DPT),
-    point_head=DPTConfig(output_dim=4, activation="inv_log", **TINY_DPT),
+    point_head=None,  # the same stages as the depth head's
     track_head=None, dtype="float32",
 )
 TINY_PI3 = Pi3Config(
@@ -43,8 +43,7 @@ def vggt_sparse_record():
 
 def test_breakdown_vggt_sparse_stages_compose_to_the_forward(vggt_sparse_record):
     composition = vggt_sparse_record["composition_rel_l2"]
-    assert set(composition) == {"pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf", "world_points",
-                                "world_points_conf"}
+    assert set(composition) == {"pose_enc", "extrinsic", "intrinsic", "depth", "depth_conf"}
     for name, rel in composition.items():
         assert rel <= COMPOSITION_RTOL, f"{name}: the stages give rel L2 {rel:.2e} against the forward"
 
@@ -53,7 +52,7 @@ def test_breakdown_vggt_record_adds_up(vggt_sparse_record):
     record = vggt_sparse_record
     json.dumps(record)
     assert set(record["components"]) == {"encoder", "layout", "frame_blocks", "global_blocks", "camera_head",
-                                         "depth_head", "point_head"}
+                                         "depth_head"}
     assert set(record["components"]["global_blocks"]["parts"]) == {
         "norms_rope", "attention_proj", "layout", "mask", "attention", "mlp", "residual"}
     assert set(record["components"]["frame_blocks"]["parts"]) == {

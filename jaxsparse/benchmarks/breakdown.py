@@ -78,22 +78,36 @@ class Stage:
         return jax.block_until_ready(self.compiled(*self.args))
 
 
+def _signature(args: tuple) -> tuple:
+    leaves, treedef = jax.tree.flatten(args)
+    return treedef, tuple((tuple(np.shape(a)), str(jnp.result_type(a))) for a in leaves)
+
+
 class Recorder:
     """Compiles each stage once (keyed by name), calls it, and keeps the first call's arguments for
-    timing. `all_layers`: per-block stages run for every layer (composition) instead of layer 0."""
+    timing. `all_layers`: per-block stages run for every layer (composition) instead of layer 0.
+    `share`: a hashable that, with the argument shapes, identifies the computation, so that stages of
+    the same computation (the frame and global blocks' norms, projections and MLPs) share one compile."""
 
     def __init__(self, all_layers: bool = False):
         self.all_layers = all_layers
         self.stages: dict[str, Stage] = {}
+        self.shared: dict[tuple, Callable] = {}
 
     def layers(self, count: int) -> range:
         return range(count if self.all_layers else 1)
 
-    def __call__(self, name: str, component: str, part: str, count: int, fn: Callable, *args: Any) -> Any:
+    def __call__(self, name: str, component: str, part: str, count: int, fn: Callable, *args: Any,
+                 share: Any = None) -> Any:
         stage = self.stages.get(name)
         if stage is None:
             start = time.perf_counter()
-            compiled = jax.jit(fn).lower(*args).compile()
+            key = None if share is None else (share, _signature(args))
+            compiled = self.shared.get(key) if key is not None else None
+            if compiled is None:
+                compiled = jax.jit(fn).lower(*args).compile()
+                if key is not None:
+                    self.shared[key] = compiled
             stage = Stage(name, component, part, count, compiled, args, time.perf_counter() - start)
             self.stages[name] = stage
             return stage.call()
@@ -148,18 +162,19 @@ def run_block(rec: Recorder, component: str, stack: nnx.Module, x: Array, index:
 
         return fn
 
-    def stage(name, fn, *args):
-        return rec(f"{component}.{name}", component, PART_OF_STAGE[name], count, fn, *args)
+    def stage(name, fn, *args, graphdefs=()):
+        share = (name, heads, *graphdefs)  # the same computation in another stack of the same structure
+        return rec(f"{component}.{name}", component, PART_OF_STAGE[name], count, fn, *args, share=share)
 
-    h = stage("norm1", apply(norm1), norm1[1], i, x)
-    qkv_out = stage("qkv", apply(qkv), qkv[1], i, h)
-    q, k, v = stage("qk_rope", qk_rope, q_norm[1], k_norm[1], i, qkv_out, rope)
+    h = stage("norm1", apply(norm1), norm1[1], i, x, graphdefs=(norm1[0],))
+    qkv_out = stage("qkv", apply(qkv), qkv[1], i, h, graphdefs=(qkv[0],))
+    q, k, v = stage("qk_rope", qk_rope, q_norm[1], k_norm[1], i, qkv_out, rope, graphdefs=(q_norm[0], k_norm[0]))
     o = attend(rec, q, k, v)
-    branch = stage("proj", output, proj[1], i, o)
-    x = stage("residual1", residual(ls1), ls1[1], i, x, branch)
-    h = stage("norm2", apply(norm2), norm2[1], i, x)
-    branch = stage("mlp", apply(mlp), mlp[1], i, h)
-    return stage("residual2", residual(ls2), ls2[1], i, x, branch)
+    branch = stage("proj", output, proj[1], i, o, graphdefs=(proj[0],))
+    x = stage("residual1", residual(ls1), ls1[1], i, x, branch, graphdefs=(ls1[0],))
+    h = stage("norm2", apply(norm2), norm2[1], i, x, graphdefs=(norm2[0],))
+    branch = stage("mlp", apply(mlp), mlp[1], i, h, graphdefs=(mlp[0],))
+    return stage("residual2", residual(ls2), ls2[1], i, x, branch, graphdefs=(ls2[0],))
 
 
 def frame_attend(component: str, count: int) -> Callable:
@@ -353,7 +368,7 @@ def pi3_stages(rec: Recorder, model: nnx.Module, images: Array, sparse: attn_lib
             return chunked_map(lambda t: module(t, rope)[0], dec_out, cfg.frames_chunk_size)
 
         hidden[name] = rec(f"{name}_decoder", "head_decoders", f"{name}_decoder", 1, decoder, state, dec_out,
-                           head_rope)
+                           head_rope, share=("head_decoder", graphdef))
     def output_heads(state, point, conf, camera):
         pi3 = nnx.merge(model_graphdef, state)
         point_head, conf_head, camera_head = pi3.point_head, pi3.conf_head, pi3.camera_head
