@@ -36,6 +36,8 @@ from jaxsparse.kernels.mask import (
 # tokens (one block-sparse attention over the whole sequence); reference_quirk: the reference code's
 # kernel key sequence [patch; special], special keys inside the last patch block follow its selection
 SPECIALS = ("dense_specials", "no_special", "reference_quirk")
+# one global layer's learned block-score projections: {"w_q": [H, D, D], "w_k": [H, D, D]} (jaxsparse.projections)
+Projection = dict[str, jax.Array]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +123,9 @@ class SparseConfig:
     specials: treatment of the special tokens, one of `SPECIALS` (default the paper's "dense_specials").
     hilbert: order each frame's patch tokens along a Hilbert curve before blocking (the reference's
         optional `use_hilbert`; needs the layout's patch grid). The output is in model order.
+    projections: score the pooled blocks with learned per-head projections (`jaxsparse.projections`);
+        the weights are a traced argument of the forward (`global_attention(..., projection=)`), never
+        stored here.
 
     A dense config (`is_dense`: rho = 0, or every layer excluded) runs the platform's best dense
     kernel, not the sparse machinery at 100%. "Neither rule given" (`sparsity=None` and no
@@ -139,6 +144,7 @@ class SparseConfig:
     hilbert: bool = False
     seed: int = 0
     similarity_threshold: float = SPARGE_SIMILARITY
+    projections: bool = False
 
     def __post_init__(self):
         selector_rule(self.selector, self.sparsity, self.cdf_threshold, "SparseConfig")
@@ -150,6 +156,8 @@ class SparseConfig:
             raise ValueError(f"SparseConfig: specials must be one of {SPECIALS}, got {self.specials!r}")
         if not isinstance(self.hilbert, bool):
             raise ValueError(f"SparseConfig: hilbert must be a bool, got {self.hilbert!r}")
+        if not isinstance(self.projections, bool):
+            raise ValueError(f"SparseConfig: projections must be a bool, got {self.projections!r}")
         if not isinstance(self.seed, int | np.integer) or isinstance(self.seed, bool):
             raise ValueError(f"SparseConfig: seed must be an int, got {self.seed!r}")
         if not isinstance(self.similarity_threshold, int | float) or isinstance(self.similarity_threshold, bool):
@@ -198,7 +206,8 @@ def frame_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
     return dense_attention(q, k, v)
 
 
-def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = None, observe=None):
+def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = None, observe=None,
+                            projection: Projection | None = None):
     """The attention function of a global block whose rows are frames.
 
     Returns `attend(q, k, v)` for q, k, v `[B*S, P, H, D]` (row = one frame of `layout`, P = special +
@@ -206,6 +215,7 @@ def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = N
     sequence for `global_attention`, and the output is split back into frame rows.
     observe: optional capture hook `observe(q, k, v, out) -> dict of arrays` on the joined `[B, T, H, D]`
     arrays (the model's own q/k after qk-norm and RoPE); its result is returned as `stats["capture"]`.
+    projection: this layer's learned block-score projection (see `global_attention`).
     """
     per_frame = layout.special + layout.patch
 
@@ -221,7 +231,7 @@ def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = N
             return a.reshape(rows // layout.frames, layout.tokens, heads, dim)
 
         q_seq, k_seq, v_seq = joined(q), joined(k), joined(v)
-        out, stats = global_attention(q_seq, k_seq, v_seq, layout, config)
+        out, stats = global_attention(q_seq, k_seq, v_seq, layout, config, projection)
         if observe is not None:
             stats = {**stats, "capture": observe(q_seq, k_seq, v_seq, out)}
         return out.reshape(rows, tokens, heads, dim), stats
@@ -274,6 +284,7 @@ def global_attention(
     v: jax.Array,
     layout: TokenLayout,
     config: SparseConfig | None = None,
+    projection: Projection | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Attention over all frames of a sequence: q, k, v `[B, T, H, D]` -> (out `[B, T, H, D]`, stats).
 
@@ -281,6 +292,8 @@ def global_attention(
     stats `block_sparsity` (1 - mean of the patch-block mask) and `skipped_fraction` (fraction of all
     T x T query-key pairs not computed; special rows and columns count as computed). Static shapes:
     works under jit and inside `lax.scan`. Stats are float32 (float64 for float64 inputs).
+    projection: `{"w_q", "w_k"}` `[H, D, D]`, the layer's learned block-score projections; required by
+    (and only used with) a sparse `SparseConfig(projections=True)`.
     """
     if q.ndim != 4 or q.shape != k.shape or q.shape != v.shape:
         raise ValueError(
@@ -298,18 +311,38 @@ def global_attention(
     stats_dtype = jnp.promote_types(q.dtype, jnp.float32)
     if config is None or config.is_dense or layout.patch == 0:
         return dense_attention(q, k, v), empty_stats(stats_dtype)
+    check_layer_projection(config, projection, "global_attention")
     if config.hilbert:
         order = hilbert_tokens(layout)
-        out, stats = _sparse_attention(q[:, order], k[:, order], v[:, order], layout, config, stats_dtype)
+        out, stats = _sparse_attention(q[:, order], k[:, order], v[:, order], layout, config, stats_dtype,
+                                       projection)
         return out[:, np.argsort(order)], stats
-    return _sparse_attention(q, k, v, layout, config, stats_dtype)
+    return _sparse_attention(q, k, v, layout, config, stats_dtype, projection)
 
 
-def predict_mask(q: jax.Array, k: jax.Array, config: SparseConfig) -> BlockMask:
-    """`predict_block_mask` of q `[B, Tq, H, D]` against k `[B, Tk, H, D]` with the rule of `config`."""
+def check_layer_projection(config: SparseConfig, projection: Projection | None, where: str) -> None:
+    """ValueError unless a projection is given exactly when `config.projections` asks for one."""
+    if config.projections and projection is None:
+        raise ValueError(f"{where}: SparseConfig(projections=True) needs this layer's projection weights "
+                         "(jaxsparse.load_projections / reconstruct(..., projections=DIR)); none were given")
+    if not config.projections and projection is not None:
+        raise ValueError(f"{where}: projection weights were given but SparseConfig.projections is False "
+                         "(set projections=True to score blocks with them)")
+    if projection is not None and (not isinstance(projection, dict) or set(projection) != {"w_q", "w_k"}):
+        raise ValueError(f"{where}: a layer's projection must be a dict with keys w_q and w_k, got "
+                         f"{sorted(projection) if isinstance(projection, dict) else type(projection).__name__}")
+
+
+def predict_mask(q: jax.Array, k: jax.Array, config: SparseConfig, projection: Projection | None = None
+                 ) -> BlockMask:
+    """`predict_block_mask` of q `[B, Tq, H, D]` against k `[B, Tk, H, D]` with the rule of `config`
+    (and, with `config.projections`, the layer's learned `projection` `{"w_q", "w_k"}` `[H, D, D]`)."""
+    check_layer_projection(config, projection, "predict_mask")
+    weights = {} if projection is None else {"w_q": projection["w_q"], "w_k": projection["w_k"]}
     return predict_block_mask(
         q,
         k,
+        **weights,
         sparsity=config.ratio,
         cdf_threshold=config.cdf_threshold,
         block_q=config.block_q,
@@ -328,11 +361,11 @@ def computed_fraction(mask: BlockMask, dtype=jnp.float32) -> jax.Array:
     return jnp.einsum("bhqk,q,k->bh", mask.selected.astype(dtype), jnp.asarray(rows, dtype), jnp.asarray(keys, dtype))
 
 
-def _sparse_attention(q, k, v, layout: TokenLayout, config: SparseConfig, stats_dtype):
+def _sparse_attention(q, k, v, layout: TokenLayout, config: SparseConfig, stats_dtype, projection=None):
     """The sparse paths of `global_attention` (tokens already in blocking order)."""
     tokens = layout.tokens
     if config.specials == "no_special":  # every token pooled, selected and masked like a patch
-        mask = predict_mask(q, k, config)
+        mask = predict_mask(q, k, config, projection)
         out = block_sparse_attention(q, k, v, mask, backend=config.backend)
         stats = {
             "block_sparsity": mask.block_sparsity(stats_dtype),
@@ -342,7 +375,7 @@ def _sparse_attention(q, k, v, layout: TokenLayout, config: SparseConfig, stats_
     q_special, q_patch = split_tokens(q, layout)
     k_special, k_patch = split_tokens(k, layout)
     v_special, v_patch = split_tokens(v, layout)
-    mask = predict_mask(q_patch, k_patch, config)
+    mask = predict_mask(q_patch, k_patch, config, projection)
     if config.specials == "reference_quirk" and layout.special:
         kernel_mask = append_key_blocks(mask, k_patch.shape[1] + k_special.shape[1])
         k_cat = jnp.concatenate([k_patch, k_special], axis=1)

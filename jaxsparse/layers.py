@@ -341,6 +341,7 @@ def run_alternating(
     *,
     skip: tuple[int, ...] | None = None,
     capture: Any = None,
+    projections: dict[str, Array] | None = None,
 ) -> tuple[Array, Array | None, Stats]:
     """Rounds of (frame block, global block) over tokens x `[B*S, P, C]`, S = `layout.frames`.
 
@@ -353,9 +354,13 @@ def run_alternating(
     skip: global layers whose whole block is the identity (`lax.cond` inside the scan: skipped work
     is not done; None = no skip path). capture: a `jaxsparse.analysis.CaptureConfig`; its analyses of
     the chosen layers' q/k/v are computed inside the scan and returned as `stats["capture"]`
-    (leading axis = the captured layers, in the config's order).
+    (leading axis = the captured layers, in the config's order). projections: learned block-score
+    projections `{"w_q", "w_k"}` `[rounds, H, D, D]` (a traced input; layer i's slice goes to global
+    layer i inside the scan), used by a `SparseConfig(projections=True)` and by capture quality configs.
     """
     rounds = jax.tree.leaves(nnx.state(frame_blocks))[0].shape[0]
+    heads = global_blocks.attn.num_heads
+    check_layer_projections(projections, rounds, heads, x.shape[-1] // heads, sparse)
     slot = np.array([kept.index(i) if i in kept else 0 for i in range(rounds)], np.int32)
     is_kept = np.array([i in kept for i in range(rounds)])
     buffer = jnp.zeros((len(kept),) + x.shape[:2] + (2 * x.shape[-1],), x.dtype)
@@ -373,14 +378,17 @@ def run_alternating(
         check_capture_layers(capture, rounds)
         captured = np.array([i in capture.layers for i in range(rounds)])
         capture_slot = np.array([capture.slot(i) or 0 for i in range(rounds)], np.int32)
-        heads, dim = global_blocks.attn.num_heads, x.shape[-1] // global_blocks.attn.num_heads
+        dim = x.shape[-1] // heads
         seq = jax.ShapeDtypeStruct((x.shape[0] // layout.frames, layout.tokens, heads, dim), x.dtype)
-        shapes = jax.eval_shape(lambda q, k, v: capture_layer(q, k, v, layout, capture), seq, seq, seq)
+        one_projection = None if projections is None else jax.tree.map(
+            lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), projections)
+        shapes = jax.eval_shape(lambda q, k, v, w: capture_layer(q, k, v, layout, capture, w), seq, seq, seq,
+                                one_projection)
         capture_buf = jax.tree.map(lambda s: jnp.zeros((len(capture.layers),) + s.shape, s.dtype), shapes)
 
-        def observe_layer(flag):
+        def observe_layer(flag, projection):
             def observe(q, k, v, out):
-                return jax.lax.cond(flag, lambda: capture_layer(q, k, v, layout, capture),
+                return jax.lax.cond(flag, lambda: capture_layer(q, k, v, layout, capture, projection),
                                     lambda: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
 
             return observe
@@ -391,10 +399,12 @@ def run_alternating(
         def step(blocks, carry, xs):
             frame_block, global_block = blocks
             tokens, kept_buf, cap_buf = carry
-            layer_slot, keep, skipped, is_captured, cap_slot = xs
+            layer_slot, keep, skipped, is_captured, cap_slot, projection = xs
             frame_out, _ = frame_block(tokens, rope)
-            observe = observe_layer(is_captured) if observe_layer is not None else None
-            global_attend = attn_lib.frames_global_attention(layout, layer_sparse, observe)
+            observe = observe_layer(is_captured, projection) if observe_layer is not None else None
+            uses_projection = layer_sparse is not None and layer_sparse.projections
+            global_attend = attn_lib.frames_global_attention(layout, layer_sparse, observe,
+                                                             projection if uses_projection else None)
 
             def run_global(h):
                 return global_block(h, rope, global_attend)
@@ -433,7 +443,7 @@ def run_alternating(
             carry,
             make_step(sparse_layer),
             xs=(slot[start:stop], is_kept[start:stop], is_skipped[start:stop], captured[start:stop],
-                capture_slot[start:stop]),
+                capture_slot[start:stop], None if projections is None else slice_layers(projections, start, stop)),
             start=start,
             stop=stop,
         )
@@ -444,6 +454,26 @@ def run_alternating(
         stats["capture"] = carry[2]
     all_out = jnp.concatenate(all_parts, axis=0) if keep_all else None
     return carry[1], all_out, stats
+
+
+def check_layer_projections(projections: dict[str, Array] | None, rounds: int, heads: int, head_dim: int,
+                            sparse: attn_lib.SparseConfig | None) -> None:
+    """ValueError unless `projections` is None or `{"w_q", "w_k"}` float `[rounds, heads, head_dim, head_dim]`,
+    and present when `sparse` asks for learned projections."""
+    if projections is None:
+        if sparse is not None and sparse.projections and not sparse.is_dense:
+            raise ValueError("projections: SparseConfig(projections=True) needs the learned projection weights "
+                             "(jaxsparse.load_projections); none were given")
+        return
+    if not isinstance(projections, dict) or set(projections) != {"w_q", "w_k"}:
+        keys = sorted(projections) if isinstance(projections, dict) else type(projections).__name__
+        raise ValueError(f"projections: expected a dict with keys w_q and w_k, got {keys}")
+    expected = (rounds, heads, head_dim, head_dim)
+    for name, w in projections.items():
+        if tuple(np.shape(w)) != expected or not jnp.issubdtype(w.dtype, jnp.floating):
+            raise ValueError(f"projections: {name} must be a float array of shape {list(expected)} (global layers, "
+                             f"heads, head_dim, head_dim) for this model, got {getattr(w, 'dtype', '?')} "
+                             f"{list(np.shape(w))}")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -186,6 +186,36 @@ def block_self_similarity(x: jax.Array, block: int) -> jax.Array:
     return jnp.sum(summed * summed, axis=-1) / jnp.asarray(valid * valid, acc)
 
 
+def check_projection(w_q: jax.Array | None, w_k: jax.Array | None, heads: int, head_dim: int, where: str) -> None:
+    """Raise ValueError unless w_q and w_k are both None or both `[heads, head_dim, head_dim]` float arrays."""
+    if (w_q is None) != (w_k is None):
+        raise ValueError(f"{where}: give both w_q and w_k (learned block-score projections) or neither")
+    if w_q is None:
+        return
+    expected = (heads, head_dim, head_dim)
+    for name, w in (("w_q", w_q), ("w_k", w_k)):
+        if tuple(w.shape) != expected or not jnp.issubdtype(w.dtype, jnp.floating):
+            raise ValueError(f"{where}: {name} must be a float array of shape {list(expected)} (heads, head_dim, "
+                             f"head_dim), got {getattr(w, 'dtype', type(w).__name__)} {list(w.shape)}")
+
+
+def project_pooled(pooled: jax.Array, w: jax.Array) -> jax.Array:
+    """Pooled blocks `[B, H, n, D]` times the per-head projection `w` `[H, D, D]` (`x @ w[h]`), in HIGHEST precision
+    (an identity `w` returns `pooled` exactly, on accelerators too)."""
+    return jnp.einsum("bhnd,hde->bhne", pooled, w.astype(pooled.dtype), precision=jax.lax.Precision.HIGHEST)
+
+
+def pooled_scores(pooled_q: jax.Array, pooled_k: jax.Array, w_q: jax.Array | None = None,
+                  w_k: jax.Array | None = None) -> jax.Array:
+    """Block logits `[B, H, nQ, nK]` = `(pq w_q) . (pk w_k) / sqrt(D)` of pooled q `[B, H, nQ, D]` and k
+    `[B, H, nK, D]`; without projections the training-free `pq . pk / sqrt(D)`. The scores the selector ranks
+    and the learned projections are trained on (`jaxsparse.projections`)."""
+    if w_q is not None:
+        pooled_q, pooled_k = project_pooled(pooled_q, w_q), project_pooled(pooled_k, w_k)
+    scores = jnp.einsum("bhqd,bhkd->bhqk", pooled_q, pooled_k, precision=matmul_precision())
+    return scores / math.sqrt(pooled_q.shape[-1])
+
+
 @functools.partial(
     jax.jit,
     static_argnames=("sparsity", "cdf_threshold", "block_q", "block_k", "pooling", "selector", "seed",
@@ -195,6 +225,8 @@ def predict_block_mask(
     q: jax.Array,
     k: jax.Array,
     *,
+    w_q: jax.Array | None = None,
+    w_k: jax.Array | None = None,
     sparsity: float | None = None,
     cdf_threshold: float | None = None,
     block_q: int = 128,
@@ -219,6 +251,9 @@ def predict_block_mask(
     whose self-similarity is <= `similarity_threshold` (its `simthreshd1`) are excluded from the
     softmax and always kept, rows of such query blocks keep everything, the other blocks by the
     paper's count on the renormalised scores).
+
+    w_q, w_k: optional learned per-head projections `[H, D, D]` applied to the pooled q and k before
+    scoring (`pooled_scores`); identity matrices give the training-free mask exactly.
     """
     where = "predict_block_mask"
     sparsity, cdf_threshold = selector_rule(selector, sparsity, cdf_threshold, where)
@@ -232,12 +267,11 @@ def predict_block_mask(
     if q.shape[1] == 0 or k.shape[1] == 0:
         raise ValueError(f"{where}: q and k need at least one token; got q {q.shape} and k {k.shape}")
 
-    head_dim = q.shape[-1]
+    check_projection(w_q, w_k, q.shape[2], q.shape[3], where)
     pooled_q = pool_blocks(q, block_q, pooling)  # [B, H, nQ, D]
     pooled_k = pool_blocks(k, block_k, pooling)  # [B, H, nK, D]
     num_k_blocks = pooled_k.shape[2]
-    scores = jnp.einsum("bhqd,bhkd->bhqk", pooled_q, pooled_k, precision=matmul_precision())
-    scores = scores / math.sqrt(head_dim)
+    scores = pooled_scores(pooled_q, pooled_k, w_q, w_k)
     prob = jax.nn.softmax(scores, axis=-1)
     ranked = prob
     if selector == "sparge":

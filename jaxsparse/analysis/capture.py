@@ -7,7 +7,10 @@ of `CaptureConfig.layers`, and returned as the model output `attention_capture`:
 
     regions          {mean, max, row_mass_mean, row_mass_std}: [L, B, H, 4] (REGIONS order)
     mass             [L, B, H, nQ, nKp + 1]   (with mass=True; `block_attention_mass`)
-    quality          {recall, output_rel_l2}: [L, n_configs, B, H], block_sparsity [L, n_configs]
+    pooled_q, pooled_k  [L, B, H, nQ, D], [L, B, H, nKp, D]  (with pooled="avg"|"max": the selector's pooled
+                     patch blocks, `kernels.mask.pool_blocks`; the inputs of learned projections)
+    quality          {recall, output_rel_l2 (unless output_error=False)}: [L, n_configs, B, H], block_sparsity
+                     [L, n_configs]
     masks            tuple, per quality config, of its block map [L, B, H, nQ, nK] (with masks=True)
     correspondences  {frame, y, x, weight}: [L, B, n_points, F, top_k]
     attention_map    [L, B, map_size, map_size]
@@ -22,11 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsparse.analysis.mass import DEFAULT_CHUNK, block_attention_mass
-from jaxsparse.analysis.recall import mask_quality
+from jaxsparse.analysis.mass import DEFAULT_CHUNK, block_attention_mass, patch_sequences
+from jaxsparse.analysis.recall import mask_quality, mask_recall
 from jaxsparse.analysis.statistics import attention_map, query_correspondences, region_statistics
 from jaxsparse.attention import SparseConfig, TokenLayout
 from jaxsparse.kernels import dense_attention
+from jaxsparse.kernels.mask import POOLINGS, pool_blocks
 
 
 def _is_index(value: Any) -> bool:
@@ -44,6 +48,11 @@ class CaptureConfig:
     `(frame, y, x)` for correspondences
     (top `top_k` keys per frame). map_size: side of the downsampled attention map (0 = none).
     chunk: queries per chunk of the exact softmax passes (memory O(B x chunk x T)).
+    pooled: None, or the pooling ("avg" | "max") of the patch blocks to return (`block_q`/`block_k`, Hilbert
+    order with `hilbert`). Quality configs with `projections=True` use the layer's projection weights
+    (`capture_layer(..., projection=)`).
+    output_error: also the quality configs' output error vs dense (False: recall and block sparsity only,
+    no dense or sparse attention output is computed).
     """
 
     layers: tuple[int, ...]
@@ -58,6 +67,8 @@ class CaptureConfig:
     block_q: int = 128
     block_k: int = 64
     hilbert: bool = False
+    pooled: str | None = None
+    output_error: bool = True
 
     def __post_init__(self):
         layers = tuple(self.layers) if isinstance(self.layers, list | tuple) else None
@@ -80,6 +91,10 @@ class CaptureConfig:
                 raise ValueError(f"CaptureConfig: {name} must be a positive int, got {value!r}")
         if not _is_index(self.map_size):
             raise ValueError(f"CaptureConfig: map_size must be a non-negative int, got {self.map_size!r}")
+        if not isinstance(self.output_error, bool):
+            raise ValueError(f"CaptureConfig: output_error must be a bool, got {self.output_error!r}")
+        if self.pooled is not None and self.pooled not in POOLINGS:
+            raise ValueError(f"CaptureConfig: pooled must be None or one of {POOLINGS}, got {self.pooled!r}")
         if self.chunk % self.block_q:
             raise ValueError(f"CaptureConfig: chunk must be a multiple of block_q={self.block_q}, got {self.chunk}")
 
@@ -87,10 +102,15 @@ class CaptureConfig:
         return self.layers.index(layer) if layer in self.layers else None
 
 
-def capture_layer(q: jax.Array, k: jax.Array, v: jax.Array, layout: TokenLayout, config: CaptureConfig
-                  ) -> dict[str, Any]:
-    """Every analysis `config` asks for on one layer's q/k/v `[B, T, H, D]` (model order)."""
+def capture_layer(q: jax.Array, k: jax.Array, v: jax.Array, layout: TokenLayout, config: CaptureConfig,
+                  projection: dict | None = None) -> dict[str, Any]:
+    """Every analysis `config` asks for on one layer's q/k/v `[B, T, H, D]` (model order); `projection`:
+    the layer's learned block-score projection (used by the quality configs with `projections=True`)."""
     out: dict[str, Any] = {}
+    if config.pooled is not None:
+        _, q_patch, _, k_patch = patch_sequences(q, k, layout, config.hilbert)
+        out["pooled_q"] = pool_blocks(q_patch, config.block_q, config.pooled)
+        out["pooled_k"] = pool_blocks(k_patch, config.block_k, config.pooled)
     if config.regions:
         out["regions"] = region_statistics(q, k, layout, chunk=config.chunk)
     mass = None
@@ -100,7 +120,7 @@ def capture_layer(q: jax.Array, k: jax.Array, v: jax.Array, layout: TokenLayout,
         out["mass"] = mass
     if config.quality:
         # one dense output and one block mass per block grid, shared by every config that needs it
-        dense = dense_attention(q, k, v)
+        dense = dense_attention(q, k, v) if config.output_error else None
         masses = {} if mass is None else {(config.block_q, config.block_k, config.hilbert): mass}
         results = []
         for sparse in config.quality:
@@ -108,8 +128,14 @@ def capture_layer(q: jax.Array, k: jax.Array, v: jax.Array, layout: TokenLayout,
             if sparse.specials == "dense_specials" and grid not in masses:
                 masses[grid] = block_attention_mass(q, k, layout, block_q=grid[0], block_k=grid[1],
                                                     chunk=max(config.chunk // grid[0], 1) * grid[0], hilbert=grid[2])
-            results.append(mask_quality(q, k, v, layout, sparse, chunk=config.chunk, mass=masses.get(grid),
-                                        dense=dense))
+            weights = projection if sparse.projections else None
+            if config.output_error:
+                results.append(mask_quality(q, k, v, layout, sparse, chunk=config.chunk, mass=masses.get(grid),
+                                            dense=dense, projection=weights))
+            else:
+                recall, sparsity, selected = mask_recall(q, k, layout, sparse, chunk=config.chunk,
+                                                         mass=masses.get(grid), projection=weights)
+                results.append({"recall": recall, "block_sparsity": sparsity, "mask": selected})
         maps = tuple(r.pop("mask") for r in results)
         out["quality"] = jax.tree.map(lambda *a: jnp.stack(a), *results)
         if config.masks:

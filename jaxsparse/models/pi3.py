@@ -264,7 +264,7 @@ class Pi3(nnx.Module):
 
     def aggregate(
         self, images: Array, sparse: attn_lib.SparseConfig | None = None, keep_all_layers: bool = False,
-        options: ForwardOptions | None = None,
+        options: ForwardOptions | None = None, projections: dict[str, Array] | None = None,
     ) -> dict[str, Array]:
         """Encoder + decoder. images `[B, N, H, W, 3]` in [0, 1] -> `dec_out [B*N, P, 2C]` =
         concat(last frame block, last global block) and `attention_stats` (arrays `[decoder_depth // 2]`);
@@ -285,6 +285,7 @@ class Pi3(nnx.Module):
         kept, rounds_out, stats = run_alternating(
             self.frame_blocks, self.global_blocks, tokens, rope, layout, sparse,
             kept=(cfg.rounds - 1,), keep_all=keep_all_layers, skip=options.skip_layers, capture=options.capture,
+            projections=projections,
         )
         capture = stats.pop("capture", None)
         out = {"dec_out": kept[0], "attention_stats": stats}
@@ -331,6 +332,7 @@ class Pi3(nnx.Module):
         keep_all_layers: bool = False,
         *,
         options: ForwardOptions | None = None,
+        projections: dict[str, Array] | None = None,
     ) -> dict[str, Any]:
         """images `[B, N, H, W, 3]` in [0, 1] -> `points`, `local_points`, `conf`, `camera_poses` and
         `attention_stats` (`block_sparsity`, `skipped_fraction`: arrays `[decoder_depth // 2]`, one per
@@ -342,7 +344,7 @@ class Pi3(nnx.Module):
         cfg = self.cfg
         options = ForwardOptions.resolve(options, sparse, keep_all_layers)
         keep_all_layers = options.keep_all_layers
-        dec = self.aggregate(images, options.sparse, keep_all_layers, options)
+        dec = self.aggregate(images, options.sparse, keep_all_layers, options, projections)
         b, n, h, w, _ = images.shape
         heads = chunked_map(lambda t: self.heads(t, (h, w)), dec["dec_out"], cfg.frames_chunk_size)
 

@@ -163,9 +163,11 @@ class Aggregator(nnx.Module):
         patches = self.patch_embed(x)
         return jnp.concatenate([self.special_tokens(b, s), patches], axis=1)
 
-    def __call__(self, images: Array, options: ForwardOptions) -> dict[str, Any]:
+    def __call__(self, images: Array, options: ForwardOptions, projections: dict[str, Array] | None = None
+                 ) -> dict[str, Any]:
         """Returns `layers` (`{index: [B, S, P, 2C]}` for the kept layers, or all of them when
-        `options.keep_all_layers`) and per-global-layer `attention_stats` (arrays `[depth]`)."""
+        `options.keep_all_layers`) and per-global-layer `attention_stats` (arrays `[depth]`).
+        projections: learned block-score projections `{"w_q", "w_k"}` `[depth, H, D, D]` (`jaxsparse.projections`)."""
         cfg = self.cfg
         sparse, keep_all_layers = options.sparse, options.keep_all_layers
         b, s, h, w, _ = images.shape
@@ -178,7 +180,7 @@ class Aggregator(nnx.Module):
         kept = cfg.kept_layers()
         kept_out, all_out, stats = run_alternating(
             self.frame_blocks, self.global_blocks, x, rope, layout, sparse, kept, keep_all_layers,
-            skip=options.skip_layers, capture=options.capture,
+            skip=options.skip_layers, capture=options.capture, projections=projections,
         )
         capture = stats.pop("capture", None)
 
@@ -311,12 +313,14 @@ class VGGT(nnx.Module):
         *,
         options: ForwardOptions | None = None,
         query_points: Array | None = None,
+        projections: dict[str, Array] | None = None,
     ) -> dict[str, Any]:
         """images `[B, S, H, W, 3]` in [0, 1] -> upstream outputs (channels last) + `attention_stats`.
 
         With `query_points` `[B, N, 2]` ((x, y) pixels of frame 0) the same aggregator pass also
         feeds the track head: adds `track` `[B, S, N, 2]`, `track_list` `[iters, B, S, N, 2]`, `vis`,
-        `conf` `[B, S, N]` (and `track_feature_maps` `[B, S, H/2, W/2, C]` with `keep_all_layers`)."""
+        `conf` `[B, S, N]` (and `track_feature_maps` `[B, S, H/2, W/2, C]` with `keep_all_layers`).
+        projections: learned block-score projections of the global layers (`jaxsparse.projections`)."""
         cfg = self.cfg
         options = ForwardOptions.resolve(options, sparse, keep_all_layers)
         keep_all_layers = options.keep_all_layers
@@ -324,7 +328,7 @@ class VGGT(nnx.Module):
         b, s, h, w, _ = images.shape
         if query_points is not None and self.track_head is None:
             raise ValueError("query_points: this model has no track head (config track_head=None)")
-        agg = self.aggregator(images, options)
+        agg = self.aggregator(images, options, projections)
         layers = agg["layers"]
         out: dict[str, Any] = {"attention_stats": agg["attention_stats"]}
         if "attention_capture" in agg:
