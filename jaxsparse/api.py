@@ -172,6 +172,21 @@ def parse_sparsity(text: str, what: str = "--sparsity") -> float | None:
 # reconstruct / track
 
 
+def _with_projections(sparse: SparseConfig | None, projections: Any, module: nnx.Module
+                      ) -> tuple[SparseConfig, dict[str, jax.Array]]:
+    """The sparsity config scoring with learned projections (their blocks), and their weights pytree."""
+    from jaxsparse.projections import as_projections
+
+    if sparse is None:
+        raise ValueError("projections: given, but the run is dense (sparsity 0 selects every block); pass a "
+                         "sparsity > 0 to use learned block scores")
+    loaded = as_projections(projections, module)
+    info = loaded.info
+    sparse = dataclasses.replace(sparse, projections=True, block_q=info.block_q, block_k=info.block_k,
+                                 pooling=info.pooling, hilbert=info.hilbert)
+    return sparse, loaded.weights()
+
+
 def _resolve_model(model: str | nnx.Module, checkpoint: str | os.PathLike | nnx.Module | None) -> nnx.Module:
     if isinstance(checkpoint, nnx.Module):
         return checkpoint
@@ -198,6 +213,7 @@ def reconstruct(
     query_points: Any = None,
     progress: Callable[[str, float], None] | None = None,
     notice: Callable[[str], None] | None = None,
+    projections: Any = None,
     **inputs: Any,
 ) -> Reconstruction:
     """Reconstruct cameras, depth and points of one scene with block-sparse global attention.
@@ -219,6 +235,10 @@ def reconstruct(
         integers) to track through all frames in the same forward pass (VGGT); see `track`.
     progress: called as `progress(stage, seconds)` after "preprocess", "compile" and "run".
     notice: called with a one-line message before a step that may take long (a compile).
+    projections: learned block-score projections (a folder from `jaxsparse train-projections` /
+        `save_projections`, or `jaxsparse.projections.Projections`) scoring the blocks instead of the
+        training-free rule; their blocks (block_q, block_k, pooling) are used. Projections trained for
+        another model, layer or head count are refused.
     inputs: further model inputs (see the model's `prepare_inputs`).
     """
     report = progress or (lambda stage, seconds: None)
@@ -226,10 +246,14 @@ def reconstruct(
     sparse = sparse_config(sparsity, cdf_threshold, backend, sparse_layers)
     module = _resolve_model(model, checkpoint)
     name = models.spec_of(module).name
+    if projections is not None:
+        sparse, learned = _with_projections(sparse, projections, module)
     prepared = module.preprocess(images, preprocess)
     if query_points is not None:
         inputs["query_points"] = query_points
     device_inputs = module.prepare_inputs(prepared, **inputs)
+    if projections is not None:
+        device_inputs["projections"] = learned
     # Before compiling: Linux kills an over-committed process without an exception.
     memory.check(module.cfg, len(prepared), prepared.image_size_hw, sparsity, tracking="query_points" in device_inputs)
     report("preprocess", time.perf_counter() - clock)

@@ -1,4 +1,4 @@
-"""The `jaxsparse` command line: reconstruct, convert, analyze, bench."""
+"""The `jaxsparse` command line: reconstruct, convert, analyze, train-projections, eval-projections, bench."""
 
 from __future__ import annotations
 
@@ -93,6 +93,9 @@ def _add_reconstruct(sub) -> None:
                    help="rho in [0, 1) (0 = dense, also with a threshold), or 'none' for the CDF rule alone")
     p.add_argument("--cdf-threshold", type=float, default=None, help="tau in (0, 1]; required with --sparsity none")
     p.add_argument("--backend", default="auto", choices=BACKENDS, help="sparse attention kernel")
+    p.add_argument("--projections", default=None, metavar="DIR",
+                   help="learned block-score projections (from `jaxsparse train-projections`) instead of the "
+                        "training-free scores")
     p.add_argument("--preprocess", default=None, choices=("crop", "pad", "resize", "none"),
                    help="vggt: crop (default) | pad | none; pi3: resize (default) | none")
     p.add_argument("--stride", type=int, default=None, help="video input: keep every N-th frame (default 1)")
@@ -178,11 +181,17 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         if args.checkpoint is None:
             raise ValueError(f"--checkpoint: none given; {spec.checkpoint_help}")
         model = api.load_model(args.checkpoint, model=args.model, dtype=args.dtype)
+    projections = None
+    if args.projections is not None:
+        from jaxsparse.projections import load_projections
+
+        projections = load_projections(args.projections, model)
     _stage("load", time.perf_counter() - clock)
     total = time.perf_counter()
     rec = api.reconstruct(source, sparsity=args.sparsity, cdf_threshold=args.cdf_threshold, model=model,
                           backend=args.backend, preprocess=args.preprocess, query_points=queries,
-                          progress=_stage_with(compile_times), notice=_notice_with(compile_times), **inputs)
+                          progress=_stage_with(compile_times), notice=_notice_with(compile_times),
+                          projections=projections, **inputs)
     clock = time.perf_counter()
     if video_names is not None:
         rec.preprocessing = dataclasses.replace(rec.preprocessing, names=tuple(video_names))
@@ -306,11 +315,23 @@ def main(argv: list[str] | None = None) -> int:
     from jaxsparse.analysis import cli as analysis_cli
 
     analysis_cli.add_arguments(sub.add_parser("analyze", help="attention statistics, mask quality, layer skips"))
+    from jaxsparse.projections import cli as projections_cli
+
+    projections_cli.add_train_arguments(sub.add_parser(
+        "train-projections", help="learn block-score projections (optax, orbax checkpoints)",
+        description=projections_cli.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter))
+    projections_cli.add_eval_arguments(sub.add_parser(
+        "eval-projections", help="mask recall of learned vs training-free block scores on held-out sets"))
     bench = sub.add_parser("bench", help="benchmarks with JSON output").add_subparsers(dest="bench", required=True)
     from jaxsparse.benchmarks import model as bench_model
 
     p = bench.add_parser("model", help="end-to-end forward per sparsity")
     bench_model.add_arguments(p)
+    p.add_argument("--json", action="store_true", help="print the records as a JSON array")
+    from jaxsparse.benchmarks import projections as bench_projections
+
+    p = bench.add_parser("projections", help="time per train step of learned projections + recipe estimate")
+    bench_projections.add_arguments(p)
     p.add_argument("--json", action="store_true", help="print the records as a JSON array")
     try:
         from jaxsparse.benchmarks import attention as bench_attention
@@ -334,7 +355,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "analyze":
             _enable_compilation_cache()
             return analysis_cli.run(args)
-        module = bench_model if args.bench == "model" else bench_attention
+        if args.command in ("train-projections", "eval-projections"):
+            _enable_compilation_cache()
+            run = projections_cli.run_train if args.command == "train-projections" else projections_cli.run_eval
+            return run(args)
+        module = {"model": bench_model, "projections": bench_projections}.get(args.bench, bench_attention)
         records = module.run(args)
         if args.json:
             print(json.dumps(records, indent=2))
