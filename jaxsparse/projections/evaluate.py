@@ -63,7 +63,7 @@ def evaluate_recall(
     preprocess: str | None = None,
     chunk: int = DEFAULT_CHUNK,
 ) -> dict[str, Any]:
-    """Recall (and output error) of the training-free and the learned selector on every held-out set.
+    """Recall of the training-free and the learned selector on every held-out set (every global layer).
 
     frames: the first `frames` images of each set (None = all of them). Returns a JSON-ready dict:
     `results` per sparsity with, per selector, `recall` (mean over sets, layers, heads), `recall_per_layer`,
