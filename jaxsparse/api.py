@@ -126,21 +126,48 @@ def compiled_forward(
     `fields` its `to_reconstruction` fields plus `attention_stats`. One process-wide cache, keyed by
     (graph definition, options, shapes and dtypes of parameters and inputs), so repeated calls never
     recompile. `options` may be a `SparseConfig` for the common case. `before_compile` is called
-    just before a compile (not for a cached program).
+    just before a compile (not for a cached program). With `options.mesh` the returned state is
+    replicated over the mesh and the function places images (frames split) and inputs itself.
     """
     key, state = _cache_key(model, images, options, inputs, fields)
     graphdef, options, inputs = key[0], key[1], key[-1]
     key = key[:-1]
+    if options.mesh is not None:
+        from jaxsparse import sharding
+
+        state = sharding.place(state, sharding.replicated(options.mesh))
     if key in _COMPILED:
         _COMPILED.move_to_end(key)
         return _COMPILED[key], state, False
     if before_compile is not None:
         before_compile()
-    compiled = _forward.lower(graphdef, state, images, inputs, options=options, fields=fields).compile()
+    if options.mesh is None:
+        compiled = _forward.lower(graphdef, state, images, inputs, options=options, fields=fields).compile()
+    else:
+        compiled = _sharded_program(graphdef, state, images, inputs, options, fields)
     _COMPILED[key] = compiled
     while len(_COMPILED) > _CACHE_SIZE:
         _COMPILED.popitem(last=False)
     return compiled, state, True
+
+
+def _sharded_program(graphdef, state, images, inputs, options: ForwardOptions, fields: bool) -> Callable:
+    """The compiled forward over `options.mesh`: frames of the images split over the devices, parameters
+    and other inputs replicated; the returned function places its arguments (a no-op when they are)."""
+    from jaxsparse import sharding
+
+    frames, everywhere = sharding.frames_sharding(options.mesh, 1), sharding.replicated(options.mesh)
+
+    def placed(images, inputs):
+        return jax.device_put(images, frames), sharding.place(inputs, everywhere)
+
+    compiled = _forward.lower(graphdef, state, *placed(images, inputs), options=options, fields=fields).compile()
+
+    def run(state, images, inputs):
+        return sharding.gather(compiled(state, *placed(images, inputs)))
+
+    run.compiled = compiled  # the XLA executable (memory analysis, HLO)
+    return run
 
 
 def run_model(model: nnx.Module, images: Any, sparse: SparseConfig | ForwardOptions | None = None,
@@ -198,6 +225,8 @@ def reconstruct(
     query_points: Any = None,
     progress: Callable[[str, float], None] | None = None,
     notice: Callable[[str], None] | None = None,
+    mesh: Any = None,
+    sequence_parallel: str = "auto",
     **inputs: Any,
 ) -> Reconstruction:
     """Reconstruct cameras, depth and points of one scene with block-sparse global attention.
@@ -219,6 +248,11 @@ def reconstruct(
         integers) to track through all frames in the same forward pass (VGGT); see `track`.
     progress: called as `progress(stage, seconds)` after "preprocess", "compile" and "run".
     notice: called with a one-line message before a step that may take long (a compile).
+    mesh: a 1-D `jax.sharding.Mesh` with the axis "frames" (`jaxsparse.sharding.frames_mesh(N)`): frames
+        split over its devices (the frame count must divide by them); None = one device.
+    sequence_parallel: with a mesh, the global-attention variant: "allgather" (K/V all-gathered), "ring"
+        (K/V passed around the devices, per-device memory falling with the device count) or "auto" (the
+        memory estimate picks "allgather" when it fits, else "ring").
     inputs: further model inputs (see the model's `prepare_inputs`).
     """
     report = progress or (lambda stage, seconds: None)
@@ -231,10 +265,18 @@ def reconstruct(
         inputs["query_points"] = query_points
     device_inputs = module.prepare_inputs(prepared, **inputs)
     # Before compiling: Linux kills an over-committed process without an exception.
-    memory.check(module.cfg, len(prepared), prepared.image_size_hw, sparsity, tracking="query_points" in device_inputs)
+    devices = 1
+    if mesh is not None:
+        from jaxsparse import sharding
+
+        devices = sharding.mesh_devices(mesh)
+        sharding.check_frames(len(prepared), devices)
+    needed = memory.check(module.cfg, len(prepared), prepared.image_size_hw, sparsity,
+                          tracking="query_points" in device_inputs, devices=devices,
+                          sequence_parallel=sequence_parallel)
     report("preprocess", time.perf_counter() - clock)
     batch = jnp.asarray(prepared.images[None])
-    options = ForwardOptions(sparse=sparse)
+    options = ForwardOptions(sparse=sparse, mesh=mesh, sequence_parallel=needed.sequence_parallel or "allgather")
 
     def announce() -> None:
         if notice is not None:

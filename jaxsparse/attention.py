@@ -198,7 +198,7 @@ def frame_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
     return dense_attention(q, k, v)
 
 
-def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = None, observe=None):
+def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = None, observe=None, parallel=None):
     """The attention function of a global block whose rows are frames.
 
     Returns `attend(q, k, v)` for q, k, v `[B*S, P, H, D]` (row = one frame of `layout`, P = special +
@@ -206,7 +206,15 @@ def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = N
     sequence for `global_attention`, and the output is split back into frame rows.
     observe: optional capture hook `observe(q, k, v, out) -> dict of arrays` on the joined `[B, T, H, D]`
     arrays (the model's own q/k after qk-norm and RoPE); its result is returned as `stats["capture"]`.
+    parallel: a `jaxsparse.sharding.SequenceParallel` (frames split over a mesh): the same attention,
+    sequence-parallel (`jaxsparse.sharding.frames_global_attention`).
     """
+    if parallel is not None:
+        if observe is not None:
+            raise ValueError("capture: attention capture is not supported with a mesh; run the analysis on one device")
+        from jaxsparse import sharding
+
+        return sharding.frames_global_attention(layout, config, parallel)
     per_frame = layout.special + layout.patch
 
     def attend(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:

@@ -124,6 +124,12 @@ def _add_reconstruct(sub) -> None:
                    help="what --poses holds (OpenCV axes)")
     p.add_argument("--dtype", default=None, choices=("auto", "float32", "bfloat16"),
                    help="compute dtype of the model (default: its config's, auto = bfloat16 on GPU, float32 on CPU)")
+    p.add_argument("--devices", type=int, default=1,
+                   help="split the frames over the first N devices (sequence-parallel global attention); the frame "
+                        "count must divide by N")
+    p.add_argument("--sequence-parallel", default="auto", choices=("auto", "allgather", "ring"),
+                   help="with --devices N > 1: all-gathered K/V, K/V passed around a ring (less memory per device), "
+                        "or auto (the memory estimate decides)")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -164,6 +170,13 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     if args.poses:
         inputs["poses"] = _read_matrices(args.poses, "--poses", (4, 4), (3, 4))
         inputs["pose_convention"] = args.pose_convention
+    if args.devices < 1:
+        raise ValueError(f"--devices: expected a positive number of devices, got {args.devices}")
+    mesh = None
+    if args.devices > 1:
+        from jaxsparse import sharding
+
+        mesh = sharding.frames_mesh(args.devices)
     _enable_compilation_cache()
     compile_times = _CompileTimes(args.model)
     print(f"jaxsparse reconstruct: {args.model}, sparsity {args.sparsity}"
@@ -182,7 +195,8 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     total = time.perf_counter()
     rec = api.reconstruct(source, sparsity=args.sparsity, cdf_threshold=args.cdf_threshold, model=model,
                           backend=args.backend, preprocess=args.preprocess, query_points=queries,
-                          progress=_stage_with(compile_times), notice=_notice_with(compile_times), **inputs)
+                          progress=_stage_with(compile_times), notice=_notice_with(compile_times), mesh=mesh,
+                          sequence_parallel=args.sequence_parallel, **inputs)
     clock = time.perf_counter()
     if video_names is not None:
         rec.preprocessing = dataclasses.replace(rec.preprocessing, names=tuple(video_names))

@@ -341,6 +341,7 @@ def run_alternating(
     *,
     skip: tuple[int, ...] | None = None,
     capture: Any = None,
+    parallel: Any = None,
 ) -> tuple[Array, Array | None, Stats]:
     """Rounds of (frame block, global block) over tokens x `[B*S, P, C]`, S = `layout.frames`.
 
@@ -353,7 +354,8 @@ def run_alternating(
     skip: global layers whose whole block is the identity (`lax.cond` inside the scan: skipped work
     is not done; None = no skip path). capture: a `jaxsparse.analysis.CaptureConfig`; its analyses of
     the chosen layers' q/k/v are computed inside the scan and returned as `stats["capture"]`
-    (leading axis = the captured layers, in the config's order).
+    (leading axis = the captured layers, in the config's order). parallel: a
+    `jaxsparse.sharding.SequenceParallel` (frames split over a mesh) for the global attention.
     """
     rounds = jax.tree.leaves(nnx.state(frame_blocks))[0].shape[0]
     slot = np.array([kept.index(i) if i in kept else 0 for i in range(rounds)], np.int32)
@@ -394,7 +396,7 @@ def run_alternating(
             layer_slot, keep, skipped, is_captured, cap_slot = xs
             frame_out, _ = frame_block(tokens, rope)
             observe = observe_layer(is_captured) if observe_layer is not None else None
-            global_attend = attn_lib.frames_global_attention(layout, layer_sparse, observe)
+            global_attend = attn_lib.frames_global_attention(layout, layer_sparse, observe, parallel)
 
             def run_global(h):
                 return global_block(h, rope, global_attend)
@@ -571,9 +573,14 @@ def normalize_images(images: Array, dtype: Any) -> Array:
     return ((images.astype(acc) - mean) / std).astype(dtype)
 
 
-def chunked_map(fn: Callable[[Any], Any], xs: Any, chunk: int) -> Any:
+def chunked_map(fn: Callable[[Any], Any], xs: Any, chunk: int, mesh: Any = None) -> Any:
     """Apply the batched `fn` to the pytree `xs` in chunks of `chunk` rows along axis 0 (bounds
-    the working set, like upstream's frame chunking); exact because `fn` treats rows independently."""
+    the working set, like upstream's frame chunking); exact because `fn` treats rows independently.
+    mesh: rows split over a `jaxsparse.sharding` mesh: each device maps its own rows (no communication)."""
+    if mesh is not None:
+        from jaxsparse import sharding
+
+        return sharding.frame_parallel(lambda local: chunked_map(fn, local, chunk), mesh, xs)
     n = jax.tree.leaves(xs)[0].shape[0]
     if n <= chunk:
         return fn(xs)

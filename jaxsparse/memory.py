@@ -11,8 +11,9 @@ reports for the compiled forward of `jaxsparse.api` (arguments + outputs + tempo
   read are kept; global attention is memory-bounded in every backend (dense kernels chunk their
   logits; the sparse backends hold one query block's keys at a time), so sparsity changes little.
 
-`devices` is the seam of multi-device runs: parameters are replicated and the frame-wise parts split
-over the devices; with the default 1 the estimate is that of one device.
+`devices` gives the per-device peak of a run over a mesh (`jaxsparse.sharding`): parameters are
+replicated, the frame-wise parts split over the devices, and the sequence-parallel global attention adds
+the all-gathered K/V ("allgather", O(T)) or the K/V shards in flight ("ring", O(T / devices)).
 
 `check(...)` refuses a run whose estimate exceeds 0.9x the available memory (CPU: MemAvailable of
 /proc/meminfo; GPU: the device's `bytes_limit`; `JAXSPARSE_MEMORY_LIMIT` in bytes overrides), naming
@@ -50,6 +51,7 @@ class MemoryEstimate:
     outputs: int
     activations: int
     devices: int = 1
+    sequence_parallel: str | None = None  # the global-attention variant across devices (None: one device)
 
     @property
     def total(self) -> int:
@@ -79,8 +81,9 @@ def _itemsize(dtype: str | None, cfg: Any) -> int:
     return np.dtype(compute_dtype(dtype or getattr(cfg, "dtype", "float32"))).itemsize
 
 
-def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int) -> int:
-    """Live bytes at the peak of VGGT's forward (calibrated on XLA CPU, see tests/test_memory.py)."""
+def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int, attention: int = 0) -> int:
+    """Live bytes at the peak of VGGT's forward (calibrated on XLA CPU, see tests/test_memory.py);
+    `attention`: what a sequence-parallel global attention adds to a block's working set."""
     p = cfg.patch_size
     grid = (height // p) * (width // p)
     tokens = frames * (cfg.num_special + grid)
@@ -96,27 +99,54 @@ def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: 
         fused = chunk * (8 * height // p) * (8 * width // p) * head.features * head_bytes  # at 8x the patch grid
         heads = max(heads, full + fused)  # the heads run one after the other
     # (the geometry of the fields runs after the heads' buffers are freed; the fields are the outputs)
-    return kept + max(block, heads) + CPU_ATTENTION_BUDGET
+    return kept + max(block + attention, heads) + CPU_ATTENTION_BUDGET
 
 
-def _generic_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int) -> int:
+def _generic_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int, attention: int = 0) -> int:
     """Transformer over all tokens: a block's working set plus full-resolution fields."""
     p = cfg.patch_size
-    dim = getattr(cfg, "embed_dim", getattr(cfg, "dim", 1024))
     tokens = frames * (1 + (height // p) * (width // p))
-    return 12 * tokens * dim * itemsize + frames * height * width * _FIELD_CHANNELS * 4
+    return 12 * tokens * _width(cfg) * itemsize + attention + frames * height * width * _FIELD_CHANNELS * 4
+
+
+def _width(cfg: Any) -> int:
+    return getattr(cfg, "embed_dim", getattr(cfg, "dim", 1024))
 
 
 ACTIVATIONS = {"vggt": _vggt_activations}  # model name -> activation bytes; others use the generic rule
+SEQUENCE_PARALLEL = ("allgather", "ring")
+
+
+def sequence_parallel_bytes(model_config: Any, frames: int, image_hw: tuple[int, int], itemsize: int, devices: int,
+                            variant: str) -> int:
+    """Bytes a sequence-parallel global attention adds per device to one block's working set.
+
+    allgather: the all-gathered K and V of every frame and their special/patch split (4 x T x C);
+    ring: the K/V shard being used, the one arriving, their heads-major copies and the float32
+    accumulator of the local queries (about 7 x T/devices x C). Mask prediction adds O(blocks x C).
+    """
+    p = model_config.patch_size
+    tokens = frames * (getattr(model_config, "num_special", 1) + (image_hw[0] // p) * (image_hw[1] // p))
+    width = _width(model_config)
+    if devices == 1:
+        return 0
+    if variant == "allgather":
+        return 4 * tokens * width * itemsize
+    if variant == "ring":
+        local = -(-tokens // devices)
+        return 6 * local * width * itemsize + local * width * 4
+    raise ValueError(f"sequence_parallel: expected one of {SEQUENCE_PARALLEL}, got {variant!r}")
 
 
 def estimate(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity: float | None = None,
-             dtype: str | None = None, *, devices: int = 1, tracking: bool = False) -> MemoryEstimate:
-    """Estimated peak bytes of one forward of `frames` images of `image_hw` (preprocessed size).
+             dtype: str | None = None, *, devices: int = 1, tracking: bool = False,
+             sequence_parallel: str = "allgather") -> MemoryEstimate:
+    """Estimated peak bytes per device of one forward of `frames` images of `image_hw` (preprocessed size).
 
     sparsity: rho of the run (None: CDF rule or dense); it does not change the CPU peak of the
     backends today, and is part of the signature for backends whose peak depends on it.
-    dtype: compute dtype (None: the config's). devices: frame-wise parts split over that many devices.
+    dtype: compute dtype (None: the config's). devices: frames split over that many devices
+    (parameters replicated), global attention by `sequence_parallel` ("allgather" | "ring").
     """
     del sparsity  # every backend bounds its attention memory (module docstring)
     if not isinstance(frames, int | np.integer) or frames < 1:
@@ -127,7 +157,10 @@ def estimate(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity
     name = _model_name(model_config)
     itemsize = _itemsize(dtype, model_config)
     per_device = math.ceil(frames / devices)
-    activations = ACTIVATIONS.get(name, _generic_activations)(model_config, per_device, height, width, itemsize)
+    attention = sequence_parallel_bytes(model_config, frames, (height, width), itemsize, int(devices),
+                                        sequence_parallel)
+    activations = ACTIVATIONS.get(name, _generic_activations)(model_config, per_device, height, width, itemsize,
+                                                              attention)
     cameras = per_device * (12 + 9) * 4
     return MemoryEstimate(
         parameters=_parameter_bytes(name, model_config, tracking),
@@ -135,6 +168,7 @@ def estimate(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity
         outputs=per_device * height * width * _FIELD_CHANNELS * 4 + cameras,
         activations=int(activations),
         devices=int(devices),
+        sequence_parallel=sequence_parallel if devices > 1 else None,
     )
 
 
@@ -168,25 +202,45 @@ def _gib(value: int) -> str:
 
 
 def check(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity: float | None = None,
-          dtype: str | None = None, *, tracking: bool = False) -> MemoryEstimate:
-    """The estimate, or `MemoryLimitError` when it exceeds SAFETY x the available memory, naming what fits."""
-    needed = estimate(model_config, frames, image_hw, sparsity, dtype, tracking=tracking)
+          dtype: str | None = None, *, tracking: bool = False, devices: int = 1,
+          sequence_parallel: str = "auto") -> MemoryEstimate:
+    """The estimate, or `MemoryLimitError` when it exceeds SAFETY x the available memory, naming what fits.
+
+    With `devices` > 1 the estimate is per device; `sequence_parallel` "auto" takes "allgather" when it
+    fits, else "ring" (the returned estimate's `sequence_parallel` says which).
+    """
+    if sequence_parallel not in SEQUENCE_PARALLEL + ("auto",):
+        raise ValueError(f"sequence_parallel: expected one of {SEQUENCE_PARALLEL + ('auto',)}, got "
+                         f"{sequence_parallel!r}")
+    variants = SEQUENCE_PARALLEL if sequence_parallel == "auto" else (sequence_parallel,)
+
+    def needs(count: int = frames, variant: str = variants[-1], on: int = devices, compute: str | None = dtype):
+        return estimate(model_config, count, image_hw, sparsity, compute, devices=on, tracking=tracking,
+                        sequence_parallel=variant)
+
     available, source = available_bytes()
     budget = int(SAFETY * available)
-    if needed.total <= budget:
-        return needed
-    fits = [f for f in range(1, frames) if estimate(model_config, f, image_hw, sparsity, dtype,
-                                                    tracking=tracking).total <= budget] if frames <= 4096 else []
-    advice = [f"at most {max(fits)} frames of {image_hw[1]}x{image_hw[0]}" if fits
-              else "not even 1 frame of this size"]
+    for variant in variants if devices > 1 else variants[:1]:
+        needed = needs(variant=variant)
+        if needed.total <= budget:
+            return needed
+    fits = [f for f in range(devices, frames, devices) if needs(f).total <= budget] if frames <= 4096 else []
+    size = f"{image_hw[1]}x{image_hw[0]}"
+    advice = [f"at most {max(fits)} frames of {size}" + (f" on {devices} devices" if devices > 1 else "") if fits
+              else "not even 1 frame of this size" if devices == 1 else f"not even {devices} frames of this size"]
+    more = next((m for m in (2**i for i in range(1, 11))
+                 if m > devices and needs(variant="ring", on=m).total <= budget), None)
+    if more is not None:
+        advice.append(f"--devices {more} or more (frames split over {more} devices, ring attention)")
     from jaxsparse.layers import compute_dtype
 
     current = np.dtype(compute_dtype(dtype or getattr(model_config, "dtype", "float32"))).name
     if current != "bfloat16":
-        half = estimate(model_config, frames, image_hw, sparsity, "bfloat16", tracking=tracking).total
+        half = needs(compute="bfloat16").total
         advice.append(f"dtype bfloat16 needs {_gib(half)}" + (" and fits" if half <= budget else ", still too much"))
+    where = f" per device on {devices} devices ({needed.sequence_parallel} attention)" if devices > 1 else ""
     raise MemoryLimitError(
-        f"memory: {frames} frames of {image_hw[1]}x{image_hw[0]} need about {_gib(needed.total)} (parameters "
+        f"memory: {frames} frames of {size} need about {_gib(needed.total)}{where} (parameters "
         f"{_gib(needed.parameters)}, activations {_gib(needed.activations)}, inputs and outputs "
         f"{_gib(needed.inputs + needed.outputs)}), more than {SAFETY:g} x the {_gib(available)} available "
         f"({source}); what would fit: {'; '.join(advice)}; sparsity does not lower the peak (attention memory "

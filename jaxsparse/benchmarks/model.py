@@ -7,6 +7,7 @@ like. Records are JSON-ready dicts (one per sparsity value and measured part).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import sys
 import time
@@ -39,6 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--part", default="full", choices=("full", "aggregator", "both"),
                         help="time the whole forward, the encoder+aggregator alone, or both")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--devices", type=int, default=1,
+                        help="N > 1: compile only, per-device peak bytes (XLA memory analysis, abstract parameters) "
+                             "for 1, 2, 4, .. N devices, both sequence-parallel variants, beside the memory estimate")
+    parser.add_argument("--frame-counts", default=None,
+                        help="with --devices: comma list of frame counts for the table (default: --frames)")
 
 
 def flop_layout(name: str, cfg: Any) -> tuple[int, int, int]:
@@ -101,6 +107,10 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
             sparse_config(rho, args.cdf_threshold, args.backend)
         except ValueError as exc:
             raise ValueError(f"--sparsity / --cdf-threshold: {exc}") from exc
+    if args.devices < 1:
+        raise ValueError(f"--devices: expected a positive integer, got {args.devices}")
+    if args.devices > 1:
+        return memory_table(args, rhos)
     name = args.model
     if args.checkpoint:
         model = load_model(args.checkpoint, model=name, dtype=args.dtype)
@@ -166,6 +176,57 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
             )
     return records
 
+
+
+def memory_table(args: argparse.Namespace, rhos: list[float | None]) -> list[dict[str, Any]]:
+    """Per-device peak bytes of the sharded forward from XLA's memory analysis, compiled from abstract
+    parameters (nothing allocated: eight replicas of VGGT-1B do not fit a workstation), beside
+    `jaxsparse.memory.estimate` for the same run."""
+    from jaxsparse import memory, sharding
+    from jaxsparse.api import _forward, sparse_config
+
+    name = args.model
+    preset = args.preset or models.spec(name).default_preset
+    cfg = models.spec(name).preset(preset)
+    if args.dtype is not None:
+        cfg = dataclasses.replace(cfg, dtype=args.dtype)
+    counts = [int(f) for f in (args.frame_counts or str(args.frames)).split(",") if f.strip()]
+    if not counts or min(counts) < 1:
+        raise ValueError(f"--frame-counts: expected a comma list of positive integers, got {args.frame_counts!r}")
+    graphdef, state = nnx.split(models.abstract_model(name, cfg))
+    device_counts = [d for d in (2**i for i in range(11)) if d <= args.devices]
+    records = []
+    for devices in device_counts:
+        mesh = sharding.frames_mesh(devices) if devices > 1 else None
+        everywhere = None if mesh is None else sharding.replicated(mesh)
+        placed = jax.tree.map(lambda x, on=everywhere: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on), state)
+        for frames in counts:
+            if frames % devices:
+                continue
+            shape = (1, frames, args.height, args.width, 3)
+            images = jax.ShapeDtypeStruct(shape, jnp.float32, sharding=None if mesh is None else
+                                          sharding.frames_sharding(mesh, 1))
+            for rho in rhos:
+                sparse = sparse_config(rho, args.cdf_threshold, args.backend)
+                for variant in (("allgather", "ring") if devices > 1 else ("allgather",)):
+                    options = ForwardOptions(sparse=sparse, mesh=mesh, sequence_parallel=variant)
+                    start = time.perf_counter()
+                    compiled = _forward.lower(graphdef, placed, images, {}, options=options, fields=True).compile()
+                    seconds = time.perf_counter() - start
+                    peak = _peak_bytes(compiled)
+                    estimate = memory.estimate(cfg, frames, (args.height, args.width), rho, args.dtype,
+                                               devices=devices, sequence_parallel=variant).total
+                    records.append({
+                        "model": name, "preset": preset, "dtype": str(compute_dtype(cfg.dtype)), "frames": frames,
+                        "height": args.height, "width": args.width, "sparsity": rho, "devices": devices,
+                        "sequence_parallel": variant if devices > 1 else None, "peak_bytes_per_device": peak,
+                        "estimate_bytes_per_device": estimate,
+                        "estimate_error": None if not peak else estimate / peak - 1, "compile_seconds": seconds,
+                    })
+                    print(f"[bench model] {name} {frames} frames on {devices} device(s) {variant}: "
+                          f"{(peak or 0) / 2**30:.2f} GiB per device (estimate {estimate / 2**30:.2f})",
+                          file=sys.stderr)
+    return records
 
 if __name__ == "__main__":
     import json

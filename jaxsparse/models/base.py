@@ -116,12 +116,19 @@ class ForwardOptions:
     skip_layers: global layers to skip (the whole global block is the identity; frame blocks run;
         a head reading a skipped layer gets its input). None = no skip code path; `()` runs the skip
         path with nothing skipped. `jaxsparse.analysis.layer_skips` builds the paper's patterns.
+    mesh: a 1-D `jax.sharding.Mesh` with the axis "frames" (`jaxsparse.sharding.frames_mesh`): frames split
+        over its devices, global attention sequence-parallel; None = one device, the unsharded program.
+    sequence_parallel: the global-attention variant with a mesh, "allgather" (K/V all-gathered, O(T)
+        memory per device) or "ring" (K/V shards passed around, O(T / devices)); `reconstruct` resolves
+        "auto" by the memory estimate before it gets here.
     """
 
     sparse: SparseConfig | None = None
     keep_all_layers: bool = False
     capture: CaptureConfig | None = None
     skip_layers: tuple[int, ...] | None = None
+    mesh: Any = None
+    sequence_parallel: str = "allgather"
 
     def __post_init__(self):
         if self.sparse is not None and not isinstance(self.sparse, SparseConfig):
@@ -140,6 +147,20 @@ class ForwardOptions:
                 raise ValueError(f"ForwardOptions: skip_layers must be None or a tuple of non-negative ints, "
                                  f"got {self.skip_layers!r}")
             object.__setattr__(self, "skip_layers", tuple(sorted({int(i) for i in skips})))
+        if self.mesh is not None:
+            self.parallel  # noqa: B018 -- validates the mesh and the variant
+        elif self.sequence_parallel not in ("allgather", "ring"):
+            raise ValueError(f"ForwardOptions: sequence_parallel must be 'allgather' or 'ring', got "
+                             f"{self.sequence_parallel!r}")
+
+    @property
+    def parallel(self) -> Any:
+        """The `jaxsparse.sharding.SequenceParallel` of `mesh` and `sequence_parallel` (None without a mesh)."""
+        if self.mesh is None:
+            return None
+        from jaxsparse.sharding import SequenceParallel
+
+        return SequenceParallel(self.mesh, self.sequence_parallel)
 
     @classmethod
     def resolve(cls, options: ForwardOptions | None, sparse: SparseConfig | None = None,

@@ -285,6 +285,7 @@ class Pi3(nnx.Module):
         kept, rounds_out, stats = run_alternating(
             self.frame_blocks, self.global_blocks, tokens, rope, layout, sparse,
             kept=(cfg.rounds - 1,), keep_all=keep_all_layers, skip=options.skip_layers, capture=options.capture,
+            parallel=options.parallel,
         )
         capture = stats.pop("capture", None)
         out = {"dec_out": kept[0], "attention_stats": stats}
@@ -344,7 +345,7 @@ class Pi3(nnx.Module):
         keep_all_layers = options.keep_all_layers
         dec = self.aggregate(images, options.sparse, keep_all_layers, options)
         b, n, h, w, _ = images.shape
-        heads = chunked_map(lambda t: self.heads(t, (h, w)), dec["dec_out"], cfg.frames_chunk_size)
+        heads = chunked_map(lambda t: self.heads(t, (h, w)), dec["dec_out"], cfg.frames_chunk_size, options.mesh)
 
         def frames_view(t: Array, axis: int = 0) -> Array:
             return t.reshape(t.shape[:axis] + (b, n) + t.shape[axis + 1 :])

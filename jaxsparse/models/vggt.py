@@ -178,7 +178,7 @@ class Aggregator(nnx.Module):
         kept = cfg.kept_layers()
         kept_out, all_out, stats = run_alternating(
             self.frame_blocks, self.global_blocks, x, rope, layout, sparse, kept, keep_all_layers,
-            skip=options.skip_layers, capture=options.capture,
+            skip=options.skip_layers, capture=options.capture, parallel=options.parallel,
         )
         capture = stats.pop("capture", None)
 
@@ -345,7 +345,8 @@ class VGGT(nnx.Module):
                 continue
             feats = [layers[i][:, :, ps:].reshape((b * s, -1, layers[i].shape[-1])) for i in head.cfg.layers]
             run = functools.partial(head, image_hw=(h, w))
-            pred, conf = chunked_map(lambda f, run=run: run(list(f)), tuple(feats), cfg.frames_chunk_size)
+            pred, conf = chunked_map(lambda f, run=run: run(list(f)), tuple(feats), cfg.frames_chunk_size,
+                                     options.mesh)
             out[name] = pred.reshape((b, s) + pred.shape[1:])
             out[conf_name] = conf.reshape((b, s) + conf.shape[1:])
         if query_points is not None:

@@ -1,0 +1,229 @@
+"""The sequence-parallel checks of `tests/test_sharding.py`, run in a subprocess with 8 fake CPU devices.
+
+`python -m tests.sharding_checks OUT.json` (with `XLA_FLAGS=--xla_force_host_platform_device_count=8` set
+before start) runs every check in one process, to keep the compiles few, and writes the measured numbers
+as JSON; the tests compare them with their bounds. Nothing here asserts: a failing check is a number the
+test reports.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import sys
+import traceback
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from jaxsparse import api, attention, memory, models, sharding
+from jaxsparse.attention import SparseConfig, TokenLayout
+from jaxsparse.models import ForwardOptions
+from tests import fixtures
+
+DEVICES = 8
+FRAMES = 16
+IMAGE_HW = (42, 70)  # 3 x 5 patches: 30 patches per device, a block of 64 or 128 straddles up to 5 devices
+
+
+def _random(shape, seed):
+    return jnp.asarray(np.random.default_rng(seed).standard_normal(shape), jnp.float32)
+
+
+def check_masks(mesh) -> dict:
+    """Mismatching blocks between the sharded and the single-device block map, per case."""
+    cases = {
+        "rho0.5_patch20": (TokenLayout(FRAMES, 5, 20, 4, 5), SparseConfig(sparsity=0.5)),
+        "rho0.9_patch99": (TokenLayout(FRAMES, 5, 99, 9, 11), SparseConfig(sparsity=0.9)),
+        "cdf0.6_patch99": (TokenLayout(FRAMES, 5, 99, 9, 11), SparseConfig(sparsity=None, cdf_threshold=0.6)),
+        "rho0.5_cdf0.3_max_hilbert": (TokenLayout(FRAMES, 5, 99, 9, 11),
+                                      SparseConfig(sparsity=0.5, cdf_threshold=0.3, pooling="max", hilbert=True)),
+    }
+    result = {}
+    for seed, (name, (layout, config)) in enumerate(cases.items()):
+        q, k = _random((1, layout.tokens, 2, 16), seed), _random((1, layout.tokens, 2, 16), 100 + seed)
+        sharded = np.asarray(jax.jit(lambda q, k, layout=layout, config=config: sharding.sharded_block_mask(
+            q, k, layout, config, mesh))(q, k))
+        if config.hilbert:
+            order = attention.hilbert_tokens(layout)
+            q, k = q[:, order], k[:, order]
+        single = attention.predict_mask(attention.split_tokens(q, layout)[1], attention.split_tokens(k, layout)[1],
+                                        config)
+        single = np.asarray(single.selected)
+        result[name] = {"shape_equal": sharded.shape == single.shape,
+                        "mismatches": int((sharded != single).sum()) if sharded.shape == single.shape else -1,
+                        "blocks": int(single.size), "selected": int(single.sum())}
+    return result
+
+
+def check_attention(mesh) -> dict:
+    """Sharded vs single-device global attention of one layer: max |difference| of outputs and stats."""
+    layout = TokenLayout(FRAMES, 5, 99, 9, 11)
+    rows = (FRAMES, layout.special + layout.patch, 2, 16)
+    q, k, v = _random(rows, 1), _random(rows, 2), _random(rows, 3)
+    result = {}
+    for label, config in (("dense", None), ("rho0.5", SparseConfig(sparsity=0.5)),
+                          ("rho0.9_cdf0.5", SparseConfig(sparsity=0.9, cdf_threshold=0.5))):
+        single_out, single_stats = jax.jit(attention.frames_global_attention(layout, config))(q, k, v)
+        for variant in sharding.VARIANTS:
+            parallel = sharding.SequenceParallel(mesh, variant)
+            out, stats = jax.jit(attention.frames_global_attention(layout, config, parallel=parallel))(q, k, v)
+            result[f"{label}_{variant}"] = {
+                "max_abs": float(jnp.max(jnp.abs(out - single_out))),
+                "scale": float(jnp.max(jnp.abs(single_out))),
+                "block_sparsity": [float(stats["block_sparsity"]), float(single_stats["block_sparsity"])],
+                "skipped_fraction": [float(stats["skipped_fraction"]), float(single_stats["skipped_fraction"])],
+            }
+    return result
+
+
+def _collectives(hlo: str) -> dict[str, list[int]]:
+    """Element counts of the results of each collective op kind in an HLO text."""
+    found: dict[str, list[int]] = {}
+    for match in re.finditer(r"= \(?([a-z0-9]+)\[([0-9,]*)\][^=]*? (all-gather|all-reduce|collective-permute|"
+                             r"all-to-all|reduce-scatter)(?:-start)?\(", hlo):
+        dims = [int(d) for d in match.group(2).split(",") if d]
+        found.setdefault(match.group(3), []).append(int(np.prod(dims)) if dims else 1)
+    return found
+
+
+def _model_configs() -> dict:
+    """The tiny fixture architectures (random weights: only sharded == single device is checked here)."""
+    from tests.configs import pi3_config, vggt_config
+
+    configs = {}
+    for name, build in (("vggt", vggt_config), ("pi3", pi3_config)):
+        sets = fixtures.fixture_sets(name)
+        if not sets:
+            configs[name] = None
+            continue
+        cfg = build(sets[0] / "config.json")
+        if name == "vggt":
+            cfg = dataclasses.replace(cfg, track_head=None)
+        configs[name] = cfg
+    return configs
+
+
+def _fields_difference(sharded: dict, single: dict) -> dict:
+    out = {}
+    for key, value in single.items():
+        if key in ("attention_stats", "extras"):
+            continue
+        a, b = np.asarray(sharded[key], np.float64), np.asarray(value, np.float64)
+        out[key] = {"rel_l2": float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30)),
+                    "max_abs": float(np.abs(a - b).max()), "finite": bool(np.isfinite(a).all())}
+    stats = {k: float(np.abs(np.asarray(sharded["attention_stats"][k]) - np.asarray(v)).max())
+             for k, v in single["attention_stats"].items()}
+    out["attention_stats"] = stats
+    return out
+
+
+def check_models(mesh) -> dict:
+    """VGGT and pi3 (tiny fixture architectures) over 8 devices vs one, sparse and dense layers in one
+    program; HLO collectives and XLA's per-device memory analysis of the sharded programs."""
+    configs = _model_configs()
+    result = {}
+    images = jnp.asarray(np.random.default_rng(7).uniform(0, 1, (1, FRAMES) + IMAGE_HW + (3,)), jnp.float32)
+    runs = {"vggt": (SparseConfig(sparsity=0.5, layers=(0, 2)), ("allgather", "ring")),
+            "pi3": (SparseConfig(sparsity=0.9, cdf_threshold=0.5, layers=(1,)), ("ring",))}
+    for name, (config, variants) in runs.items():
+        cfg = configs[name]
+        if cfg is None:
+            result[name] = None
+            continue
+        model = models.init_random(name, cfg, 0)
+        compiled, state, _ = api.compiled_forward(model, images, ForwardOptions(sparse=config), fields=True)
+        single = jax.device_get(compiled(state, images, {}))
+        for variant in variants:
+            options = ForwardOptions(sparse=config, mesh=mesh, sequence_parallel=variant)
+            compiled, state, _ = api.compiled_forward(model, images, options, fields=True)
+            sharded = jax.device_get(compiled(state, images, {}))
+            entry = _fields_difference(sharded, single)
+            executable = compiled.compiled
+            entry["collectives"] = _collectives(executable.as_text())
+            analysis = executable.memory_analysis()
+            entry["xla_bytes"] = int(analysis.argument_size_in_bytes + analysis.output_size_in_bytes
+                                     + analysis.temp_size_in_bytes)
+            entry["estimate_bytes"] = memory.estimate(cfg, FRAMES, IMAGE_HW, config.sparsity, devices=DEVICES,
+                                                      sequence_parallel=variant).total
+            layout_tokens = model.token_count(FRAMES, IMAGE_HW)
+            heads = cfg.num_heads
+            entry["kv_elements"] = layout_tokens * cfg.embed_dim  # one full K (all frames, all heads)
+            entry["heads"] = heads
+            result[f"{name}_{variant}"] = entry
+    return result
+
+
+def check_frame_parallel(mesh) -> dict:
+    """Collectives in the frame-wise parts alone (VGGT's patch encoder and a DPT head) on sharded frames."""
+    cfg = _model_configs()["vggt"]
+    if cfg is None:
+        return {}
+    model = models.init_random("vggt", cfg, 0)
+    graphdef, state = nnx.split(model)
+    frames = sharding.frames_sharding(mesh, 1)
+    images = jax.ShapeDtypeStruct((1, FRAMES) + IMAGE_HW + (3,), jnp.float32, sharding=frames)
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding.replicated(mesh)),
+                            state)
+
+    def encoder(st, x):
+        return nnx.merge(graphdef, st).aggregator.tokens_in(x)
+
+    def depth_head(st, features):
+        m = nnx.merge(graphdef, st)
+        return m.depth_head([features] * len(m.depth_head.cfg.layers), image_hw=IMAGE_HW)
+
+    patches = (IMAGE_HW[0] // cfg.patch_size) * (IMAGE_HW[1] // cfg.patch_size)
+    features = jax.ShapeDtypeStruct((FRAMES, patches, 2 * cfg.embed_dim), jnp.float32,
+                                    sharding=sharding.frames_sharding(mesh, 0))
+    return {name: _collectives(jax.jit(fn).lower(abstract, x).compile().as_text())
+            for name, fn, x in (("encoder", encoder, images), ("depth_head", depth_head, features))}
+
+
+def check_refusals(mesh) -> dict:
+    """Messages of the inputs a sharded run refuses (empty string: not refused)."""
+    cfg = _model_configs()["vggt"] or models.spec("vggt").preset("small")
+    model = models.init_random("vggt", cfg, 0)
+    messages = {}
+    images = np.random.default_rng(0).uniform(0, 1, (12,) + IMAGE_HW + (3,)).astype(np.float32)
+
+    def refused(fn):
+        try:
+            fn()
+        except (ValueError, TypeError) as exc:
+            return str(exc)
+        return ""
+
+    original = api.compiled_forward
+    api.compiled_forward = lambda *a, **k: (_ for _ in ()).throw(AssertionError("compiled"))
+    try:
+        messages["frames"] = refused(lambda: api.reconstruct(images, model=model, preprocess="none", mesh=mesh))
+    finally:
+        api.compiled_forward = original
+    other = jax.sharding.Mesh(np.array(jax.devices()), ("data",))
+    messages["axis"] = refused(lambda: ForwardOptions(mesh=other))
+    messages["variant"] = refused(lambda: ForwardOptions(mesh=mesh, sequence_parallel="tree"))
+    messages["selector"] = refused(lambda: sharding.frames_global_attention(
+        TokenLayout(FRAMES, 1, 4), SparseConfig(sparsity=0.5, selector="random"), sharding.SequenceParallel(mesh)))
+    messages["devices"] = refused(lambda: sharding.frames_mesh(DEVICES + 1))
+    return messages
+
+
+def main(path: str) -> None:
+    results = {"device_count": jax.device_count(), "jax": jax.__version__}
+    mesh = sharding.frames_mesh(DEVICES) if jax.device_count() >= DEVICES else None
+    for name, check in (("masks", check_masks), ("attention", check_attention), ("refusals", check_refusals),
+                        ("frame_parallel", check_frame_parallel), ("models", check_models)):
+        try:
+            results[name] = check(mesh)
+        except Exception:  # reported by the test that reads this check
+            results[name] = {"error": traceback.format_exc()}
+    Path(path).write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])

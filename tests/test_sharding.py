@@ -1,0 +1,163 @@
+"""Sequence parallelism (`jaxsparse.sharding`): sharded == single device on 8 fake CPU devices.
+
+The device count is fixed when jax initialises, so the 8-device checks run in one subprocess
+(`tests/sharding_checks.py`, a handful of compiles) that writes its numbers as JSON; this process keeps
+one device. The multi-process test starts two processes joined by `jax.distributed.initialize`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxsparse import memory, models, sharding
+from tests import fixtures
+
+REPO = Path(__file__).resolve().parents[1]
+FLOAT32_NOISE = 2e-5  # max |sharded - single| relative to max |single|: summation order only
+
+
+def _run(args: list[str], env_extra: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
+    env = {**os.environ, **env_extra}
+    env.pop("JAX_NUM_CPU_DEVICES", None)
+    return subprocess.run([sys.executable, *args], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def checks(tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("shard") / "checks.json"
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
+    done = _run(["-m", "tests.sharding_checks", str(out)], {"XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}, 600)
+    assert done.returncode == 0 and out.exists(), done.stderr[-4000:]
+    results = json.loads(out.read_text())
+    assert results["device_count"] == 8, results
+    return results
+
+
+def _section(checks: dict, name: str) -> dict:
+    section = checks[name]
+    assert "error" not in section, section.get("error")
+    return section
+
+
+def test_shard_mask_is_bit_identical(checks):
+    for case, entry in _section(checks, "masks").items():
+        assert entry["shape_equal"], case
+        assert entry["mismatches"] == 0, (case, entry)
+        assert 0 < entry["selected"] < entry["blocks"], (case, entry)  # a real selection, not all or nothing
+
+
+def test_shard_attention_matches_single_device(checks):
+    for case, entry in _section(checks, "attention").items():
+        assert entry["max_abs"] <= FLOAT32_NOISE * entry["scale"], (case, entry)
+        sharded, single = entry["block_sparsity"]
+        assert sharded == single, (case, entry)  # integer counts over one division: exact
+        sharded, single = entry["skipped_fraction"]
+        assert abs(sharded - single) <= 1e-6, (case, entry)
+    assert _section(checks, "attention")["rho0.9_cdf0.5_ring"]["block_sparsity"][1] > 0.5
+
+
+@pytest.mark.parametrize("run", ["vggt_allgather", "vggt_ring", "pi3_ring"])
+def test_shard_model_matches_single_device(checks, run):
+    section = _section(checks, "models")
+    model = run.split("_")[0]
+    if section.get(model, "") is None:
+        fixtures.require(f"{model}/tiny")  # skips (fails under CI=true) without the fixture architectures
+    entry = section[run]
+    for key, diff in entry.items():
+        if key in ("attention_stats", "collectives", "xla_bytes", "estimate_bytes", "kv_elements", "heads"):
+            continue
+        assert diff["finite"], (run, key)
+        assert diff["rel_l2"] <= 1e-5, (run, key, diff)
+    assert max(entry["attention_stats"].values()) <= 1e-6, (run, entry["attention_stats"])
+
+
+def test_shard_hlo_collectives(checks):
+    """Ring: K/V move by collective-permute, no all-gather of full K/V; all-gather: K/V all-gathered;
+    frame-wise parts: no communication at all."""
+    section = _section(checks, "models")
+    if section.get("vggt", "") is None:
+        fixtures.require("vggt/tiny")
+    ring, gather = section["vggt_ring"], section["vggt_allgather"]
+    full_kv = ring["kv_elements"]
+    assert ring["collectives"].get("collective-permute"), ring["collectives"]
+    assert max(ring["collectives"].get("all-gather", [0])) < full_kv // 8, ring["collectives"]
+    assert max(gather["collectives"].get("all-gather", [0])) >= full_kv, gather["collectives"]
+    for part, found in _section(checks, "frame_parallel").items():
+        assert found == {}, (part, found)
+
+
+def test_shard_memory_estimate_matches_xla(checks):
+    section = _section(checks, "models")
+    for run in ("vggt_allgather", "vggt_ring"):
+        if run not in section:
+            fixtures.require("vggt/tiny")
+        entry = section[run]
+        assert entry["estimate_bytes"] == pytest.approx(entry["xla_bytes"], rel=0.15), (run, entry)
+
+
+def test_shard_refusals(checks):
+    messages = _section(checks, "refusals")
+    assert "12 frames do not divide over 8 devices; pass a multiple of 8 frames (e.g. 8 or 16)" in messages["frames"]
+    assert "expected a 1-D mesh with the axis 'frames'" in messages["axis"]
+    assert "sequence_parallel: expected one of ('allgather', 'ring'), got 'tree'" in messages["variant"]
+    assert "selector 'random' is not supported across devices" in messages["selector"]
+    assert "9 requested but only 8 cpu device(s)" in messages["devices"]
+
+
+def test_shard_memory_refusal_names_devices(monkeypatch):
+    cfg = models.spec("vggt").preset("small")
+    one = memory.estimate(cfg, 64, (126, 126))
+    ring8 = memory.estimate(cfg, 64, (126, 126), devices=8, sequence_parallel="ring")
+    gather8 = memory.estimate(cfg, 64, (126, 126), devices=8, sequence_parallel="allgather")
+    assert ring8.total < gather8.total < one.total and ring8.parameters == one.parameters
+    monkeypatch.setenv(memory.LIMIT_VARIABLE, str(int((ring8.total + gather8.total) / 2 / memory.SAFETY)))
+    assert memory.check(cfg, 64, (126, 126), devices=8).sequence_parallel == "ring"  # auto: allgather does not fit
+    with pytest.raises(memory.MemoryLimitError, match=r"memory: 64 frames of 126x126 need about .* per device on 8 "
+                       r"devices \(allgather attention\)"):
+        memory.check(cfg, 64, (126, 126), devices=8, sequence_parallel="allgather")
+    with pytest.raises(memory.MemoryLimitError, match=r"what would fit: .*--devices 8 or more"):
+        memory.check(cfg, 64, (126, 126))
+    with pytest.raises(ValueError, match="sequence_parallel: expected one of"):
+        memory.check(cfg, 64, (126, 126), devices=8, sequence_parallel="tree")
+
+
+def test_shard_options_default_unchanged():
+    from jaxsparse.models import ForwardOptions
+
+    assert ForwardOptions().parallel is None and ForwardOptions() == ForwardOptions(mesh=None)
+    with pytest.raises(ValueError, match="frames: 6 frames do not divide over 4 devices"):
+        sharding.check_frames(6, 4)
+    sharding.check_frames(6, 1)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_shard_multiprocess_matches_single_process(tmp_path):
+    """Two processes (one CPU device each) joined by `jax.distributed.initialize` run a sharded
+    reconstruction; each compares it with its own single-device run."""
+    port = _free_port()
+    procs = [subprocess.Popen([sys.executable, "-m", "tests.sharding_multiprocess", f"localhost:{port}", str(i),
+                               str(tmp_path / f"result{i}.json")], cwd=REPO,
+                              env={**os.environ, "JAX_PLATFORMS": "cpu"}, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outputs = [p.communicate(timeout=300) for p in procs]
+    for i, (p, (_, err)) in enumerate(zip(procs, outputs, strict=True)):
+        assert p.returncode == 0, f"process {i}: {err[-4000:]}"
+    for i in range(2):
+        result = json.loads((tmp_path / f"result{i}.json").read_text())
+        assert result["process_count"] == 2 and result["devices"] == 2, result
+        for key, value in result["rel_l2"].items():
+            assert np.isfinite(value) and value <= 1e-5, (i, key, value)
