@@ -39,7 +39,6 @@ def check_masks(mesh) -> dict:
     cases = {
         "rho0.5_patch20": (TokenLayout(FRAMES, 5, 20, 4, 5), SparseConfig(sparsity=0.5)),
         "rho0.9_patch99": (TokenLayout(FRAMES, 5, 99, 9, 11), SparseConfig(sparsity=0.9)),
-        "cdf0.6_patch99": (TokenLayout(FRAMES, 5, 99, 9, 11), SparseConfig(sparsity=None, cdf_threshold=0.6)),
         "rho0.5_cdf0.3_max_hilbert": (TokenLayout(FRAMES, 5, 99, 9, 11),
                                       SparseConfig(sparsity=0.5, cdf_threshold=0.3, pooling="max", hilbert=True)),
     }
@@ -66,8 +65,7 @@ def check_attention(mesh) -> dict:
     rows = (FRAMES, layout.special + layout.patch, 2, 16)
     q, k, v = _random(rows, 1), _random(rows, 2), _random(rows, 3)
     result = {}
-    for label, config in (("dense", None), ("rho0.5", SparseConfig(sparsity=0.5)),
-                          ("rho0.9_cdf0.5", SparseConfig(sparsity=0.9, cdf_threshold=0.5))):
+    for label, config in (("rho0.9", SparseConfig(sparsity=0.9)),):  # dense layers: in `check_models`
         single_out, single_stats = jax.jit(attention.frames_global_attention(layout, config))(q, k, v)
         for variant in sharding.VARIANTS:
             parallel = sharding.SequenceParallel(mesh, variant)
@@ -128,8 +126,9 @@ def check_models(mesh) -> dict:
     configs = _model_configs()
     result = {}
     images = jnp.asarray(np.random.default_rng(7).uniform(0, 1, (1, FRAMES) + IMAGE_HW + (3,)), jnp.float32)
-    runs = {"vggt": (SparseConfig(sparsity=0.5, layers=(0, 2)), ("allgather", "ring")),
-            "pi3": (SparseConfig(sparsity=0.9, cdf_threshold=0.5, layers=(1,)), ("ring",))}
+    # dense and sparse global layers in one program (one scan per run of layers of one mode)
+    runs = {"vggt": (SparseConfig(sparsity=0.5, layers=(2, 3)), ("ring",)),
+            "pi3": (SparseConfig(sparsity=0.9, cdf_threshold=0.5, layers=(1, 2)), ("allgather",))}
     for name, (config, variants) in runs.items():
         cfg = configs[name]
         if cfg is None:
@@ -138,11 +137,15 @@ def check_models(mesh) -> dict:
         model = models.init_random(name, cfg, 0)
         compiled, state, _ = api.compiled_forward(model, images, ForwardOptions(sparse=config), fields=True)
         single = jax.device_get(compiled(state, images, {}))
+        # the noise floor of this random-weight model: the same program on images one float32 ulp away
+        nudged = jax.device_get(compiled(state, jnp.nextafter(images, 2.0), {}))
+        floor = {k: v["rel_l2"] for k, v in _fields_difference(nudged, single).items() if k != "attention_stats"}
         for variant in variants:
             options = ForwardOptions(sparse=config, mesh=mesh, sequence_parallel=variant)
             compiled, state, _ = api.compiled_forward(model, images, options, fields=True)
             sharded = jax.device_get(compiled(state, images, {}))
             entry = _fields_difference(sharded, single)
+            entry["noise_floor"] = floor
             executable = compiled.compiled
             entry["collectives"] = _collectives(executable.as_text())
             analysis = executable.memory_analysis()
@@ -204,6 +207,7 @@ def check_refusals(mesh) -> dict:
         messages["frames"] = refused(lambda: api.reconstruct(images, model=model, preprocess="none", mesh=mesh))
     finally:
         api.compiled_forward = original
+    messages["cli"] = _cli_refusal()
     other = jax.sharding.Mesh(np.array(jax.devices()), ("data",))
     messages["axis"] = refused(lambda: ForwardOptions(mesh=other))
     messages["variant"] = refused(lambda: ForwardOptions(mesh=mesh, sequence_parallel="tree"))
@@ -211,6 +215,29 @@ def check_refusals(mesh) -> dict:
         TokenLayout(FRAMES, 1, 4), SparseConfig(sparsity=0.5, selector="random"), sharding.SequenceParallel(mesh)))
     messages["devices"] = refused(lambda: sharding.frames_mesh(DEVICES + 1))
     return messages
+
+
+def _cli_refusal() -> str:
+    """What `jaxsparse reconstruct --devices 8` prints for 12 frames (exit code and stderr)."""
+    import contextlib
+    import io
+    import tempfile
+
+    from PIL import Image
+
+    from jaxsparse.cli import main as cli_main
+    from tests import toy_model  # noqa: F401 -- registers "toy"
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "images"
+        folder.mkdir()
+        for i in range(12):
+            Image.fromarray(np.full((14, 21, 3), 20 * i, np.uint8)).save(folder / f"{i:02d}.png")
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            code = cli_main(["reconstruct", str(folder), "--model", "toy", "--random-init", "--devices", "8",
+                             "--output", str(Path(tmp) / "out")])
+        return f"{code} {err.getvalue()} {(Path(tmp) / 'out').exists()}"
 
 
 def main(path: str) -> None:

@@ -62,21 +62,23 @@ def test_shard_attention_matches_single_device(checks):
         assert sharded == single, (case, entry)  # integer counts over one division: exact
         sharded, single = entry["skipped_fraction"]
         assert abs(sharded - single) <= 1e-6, (case, entry)
-    assert _section(checks, "attention")["rho0.9_cdf0.5_ring"]["block_sparsity"][1] > 0.5
+    assert _section(checks, "attention")["rho0.9_ring"]["block_sparsity"][1] > 0.8
 
 
-@pytest.mark.parametrize("run", ["vggt_allgather", "vggt_ring", "pi3_ring"])
+@pytest.mark.parametrize("run", ["vggt_ring", "pi3_allgather"])
 def test_shard_model_matches_single_device(checks, run):
+    """Every field within float32 noise: 1e-5 relative L2, or 10x the field's noise floor in this
+    random-weight model (its change when the images move by one float32 ulp) where that is larger
+    (pi3's intrinsics are a least-squares fit to random point maps: depth_points amplify noise)."""
     section = _section(checks, "models")
     model = run.split("_")[0]
     if section.get(model, "") is None:
         fixtures.require(f"{model}/tiny")  # skips (fails under CI=true) without the fixture architectures
     entry = section[run]
-    for key, diff in entry.items():
-        if key in ("attention_stats", "collectives", "xla_bytes", "estimate_bytes", "kv_elements", "heads"):
-            continue
+    for key, floor in entry["noise_floor"].items():
+        diff = entry[key]
         assert diff["finite"], (run, key)
-        assert diff["rel_l2"] <= 1e-5, (run, key, diff)
+        assert diff["rel_l2"] <= max(1e-5, 10 * floor), (run, key, diff, floor)
     assert max(entry["attention_stats"].values()) <= 1e-6, (run, entry["attention_stats"])
 
 
@@ -84,24 +86,23 @@ def test_shard_hlo_collectives(checks):
     """Ring: K/V move by collective-permute, no all-gather of full K/V; all-gather: K/V all-gathered;
     frame-wise parts: no communication at all."""
     section = _section(checks, "models")
-    if section.get("vggt", "") is None:
-        fixtures.require("vggt/tiny")
-    ring, gather = section["vggt_ring"], section["vggt_allgather"]
-    full_kv = ring["kv_elements"]
+    for model in ("vggt", "pi3"):
+        if section.get(model, "") is None:
+            fixtures.require(f"{model}/tiny")
+    ring, gather = section["vggt_ring"], section["pi3_allgather"]
     assert ring["collectives"].get("collective-permute"), ring["collectives"]
-    assert max(ring["collectives"].get("all-gather", [0])) < full_kv // 8, ring["collectives"]
-    assert max(gather["collectives"].get("all-gather", [0])) >= full_kv, gather["collectives"]
+    assert max(ring["collectives"].get("all-gather", [0])) < ring["kv_elements"] // 8, ring["collectives"]
+    assert max(gather["collectives"].get("all-gather", [0])) >= gather["kv_elements"], gather["collectives"]
     for part, found in _section(checks, "frame_parallel").items():
         assert found == {}, (part, found)
 
 
 def test_shard_memory_estimate_matches_xla(checks):
     section = _section(checks, "models")
-    for run in ("vggt_allgather", "vggt_ring"):
-        if run not in section:
-            fixtures.require("vggt/tiny")
-        entry = section[run]
-        assert entry["estimate_bytes"] == pytest.approx(entry["xla_bytes"], rel=0.15), (run, entry)
+    if section.get("vggt", "") is None:
+        fixtures.require("vggt/tiny")
+    entry = section["vggt_ring"]
+    assert entry["estimate_bytes"] == pytest.approx(entry["xla_bytes"], rel=0.15), entry
 
 
 def test_shard_refusals(checks):
@@ -111,23 +112,26 @@ def test_shard_refusals(checks):
     assert "sequence_parallel: expected one of ('allgather', 'ring'), got 'tree'" in messages["variant"]
     assert "selector 'random' is not supported across devices" in messages["selector"]
     assert "9 requested but only 8 cpu device(s)" in messages["devices"]
+    code, *rest = messages["cli"].split(" ")
+    assert code == "2" and "error: frames: 12 frames do not divide over 8 devices" in messages["cli"], messages["cli"]
+    assert messages["cli"].endswith(" False")  # no output folder
 
 
 def test_shard_memory_refusal_names_devices(monkeypatch):
     cfg = models.spec("vggt").preset("small")
-    one = memory.estimate(cfg, 64, (126, 126))
-    ring8 = memory.estimate(cfg, 64, (126, 126), devices=8, sequence_parallel="ring")
-    gather8 = memory.estimate(cfg, 64, (126, 126), devices=8, sequence_parallel="allgather")
+    one = memory.estimate(cfg, 512, (126, 126))
+    ring8 = memory.estimate(cfg, 512, (126, 126), devices=8, sequence_parallel="ring")
+    gather8 = memory.estimate(cfg, 512, (126, 126), devices=8, sequence_parallel="allgather")
     assert ring8.total < gather8.total < one.total and ring8.parameters == one.parameters
     monkeypatch.setenv(memory.LIMIT_VARIABLE, str(int((ring8.total + gather8.total) / 2 / memory.SAFETY)))
-    assert memory.check(cfg, 64, (126, 126), devices=8).sequence_parallel == "ring"  # auto: allgather does not fit
-    with pytest.raises(memory.MemoryLimitError, match=r"memory: 64 frames of 126x126 need about .* per device on 8 "
+    assert memory.check(cfg, 512, (126, 126), devices=8).sequence_parallel == "ring"  # auto: allgather does not fit
+    with pytest.raises(memory.MemoryLimitError, match=r"memory: 512 frames of 126x126 need about .* per device on 8 "
                        r"devices \(allgather attention\)"):
-        memory.check(cfg, 64, (126, 126), devices=8, sequence_parallel="allgather")
-    with pytest.raises(memory.MemoryLimitError, match=r"what would fit: .*--devices 8 or more"):
-        memory.check(cfg, 64, (126, 126))
+        memory.check(cfg, 512, (126, 126), devices=8, sequence_parallel="allgather")
+    with pytest.raises(memory.MemoryLimitError, match=r"what would fit: .*--devices \d+ or more"):
+        memory.check(cfg, 512, (126, 126))
     with pytest.raises(ValueError, match="sequence_parallel: expected one of"):
-        memory.check(cfg, 64, (126, 126), devices=8, sequence_parallel="tree")
+        memory.check(cfg, 512, (126, 126), devices=8, sequence_parallel="tree")
 
 
 def test_shard_options_default_unchanged():

@@ -150,9 +150,9 @@ class Aggregator(nnx.Module):
     def special_tokens(self, batch: int, frames: int) -> Array:
         """`[B*S, 1+R, C]`: camera then register tokens, first-frame variant for frame 0."""
         tokens = jnp.concatenate([self.camera_token[...], self.register_token[...]], axis=2)
-        first = tokens[:, :1]
-        others = jnp.broadcast_to(tokens[:, 1:], (1, frames - 1) + tokens.shape[2:])
-        per_frame = jnp.concatenate([first, others], axis=1)
+        # a select per frame, not a concatenation along the frames: no communication when frames are sharded
+        first = (jnp.arange(frames) == 0)[None, :, None, None]
+        per_frame = jnp.where(first, tokens[:, :1], tokens[:, 1:])
         per_frame = jnp.broadcast_to(per_frame, (batch,) + per_frame.shape[1:])
         return per_frame.reshape((batch * frames,) + tokens.shape[2:]).astype(self.dtype)
 
