@@ -207,7 +207,7 @@ def frame_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
 
 
 def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = None, observe=None,
-                            projection: Projection | None = None):
+                            projection: Projection | None = None, parallel=None):
     """The attention function of a global block whose rows are frames.
 
     Returns `attend(q, k, v)` for q, k, v `[B*S, P, H, D]` (row = one frame of `layout`, P = special +
@@ -216,7 +216,18 @@ def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = N
     observe: optional capture hook `observe(q, k, v, out) -> dict of arrays` on the joined `[B, T, H, D]`
     arrays (the model's own q/k after qk-norm and RoPE); its result is returned as `stats["capture"]`.
     projection: this layer's learned block-score projection (see `global_attention`).
+    parallel: a `jaxsparse.sharding.SequenceParallel` (frames split over a mesh): the same attention,
+    sequence-parallel (`jaxsparse.sharding.frames_global_attention`).
     """
+    if parallel is not None:
+        if observe is not None:
+            raise ValueError("capture: attention capture is not supported with a mesh; run the analysis on one device")
+        if projection is not None or (config is not None and config.projections):
+            raise ValueError("projections: learned block-score projections are not supported with a mesh; "
+                             "run them on one device")
+        from jaxsparse import sharding
+
+        return sharding.frames_global_attention(layout, config, parallel)
     per_frame = layout.special + layout.patch
 
     def attend(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:

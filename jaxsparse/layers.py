@@ -342,6 +342,7 @@ def run_alternating(
     skip: tuple[int, ...] | None = None,
     capture: Any = None,
     projections: dict[str, Array] | None = None,
+    parallel: Any = None,
 ) -> tuple[Array, Array | None, Stats]:
     """Rounds of (frame block, global block) over tokens x `[B*S, P, C]`, S = `layout.frames`.
 
@@ -356,7 +357,8 @@ def run_alternating(
     the chosen layers' q/k/v are computed inside the scan and returned as `stats["capture"]`
     (leading axis = the captured layers, in the config's order). projections: learned block-score
     projections `{"w_q", "w_k"}` `[rounds, H, D, D]` (a traced input; layer i's slice goes to global
-    layer i inside the scan), used by a `SparseConfig(projections=True)` and by capture quality configs.
+    layer i inside the scan), used by a `SparseConfig(projections=True)` and by capture quality configs. parallel: a
+    `jaxsparse.sharding.SequenceParallel` (frames split over a mesh) for the global attention.
     """
     rounds = jax.tree.leaves(nnx.state(frame_blocks))[0].shape[0]
     heads = global_blocks.attn.num_heads
@@ -404,7 +406,7 @@ def run_alternating(
             observe = observe_layer(is_captured, projection) if observe_layer is not None else None
             uses_projection = layer_sparse is not None and layer_sparse.projections
             global_attend = attn_lib.frames_global_attention(layout, layer_sparse, observe,
-                                                             projection if uses_projection else None)
+                                                             projection if uses_projection else None, parallel)
 
             def run_global(h):
                 return global_block(h, rope, global_attend)
@@ -601,9 +603,14 @@ def normalize_images(images: Array, dtype: Any) -> Array:
     return ((images.astype(acc) - mean) / std).astype(dtype)
 
 
-def chunked_map(fn: Callable[[Any], Any], xs: Any, chunk: int) -> Any:
+def chunked_map(fn: Callable[[Any], Any], xs: Any, chunk: int, mesh: Any = None) -> Any:
     """Apply the batched `fn` to the pytree `xs` in chunks of `chunk` rows along axis 0 (bounds
-    the working set, like upstream's frame chunking); exact because `fn` treats rows independently."""
+    the working set, like upstream's frame chunking); exact because `fn` treats rows independently.
+    mesh: rows split over a `jaxsparse.sharding` mesh: each device maps its own rows (no communication)."""
+    if mesh is not None:
+        from jaxsparse import sharding
+
+        return sharding.frame_parallel(lambda local: chunked_map(fn, local, chunk), mesh, xs)
     n = jax.tree.leaves(xs)[0].shape[0]
     if n <= chunk:
         return fn(xs)

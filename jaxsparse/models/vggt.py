@@ -150,9 +150,9 @@ class Aggregator(nnx.Module):
     def special_tokens(self, batch: int, frames: int) -> Array:
         """`[B*S, 1+R, C]`: camera then register tokens, first-frame variant for frame 0."""
         tokens = jnp.concatenate([self.camera_token[...], self.register_token[...]], axis=2)
-        first = tokens[:, :1]
-        others = jnp.broadcast_to(tokens[:, 1:], (1, frames - 1) + tokens.shape[2:])
-        per_frame = jnp.concatenate([first, others], axis=1)
+        # a select per frame, not a concatenation along the frames: no communication when frames are sharded
+        first = (jnp.arange(frames) == 0)[None, :, None, None]
+        per_frame = jnp.where(first, tokens[:, :1], tokens[:, 1:])
         per_frame = jnp.broadcast_to(per_frame, (batch,) + per_frame.shape[1:])
         return per_frame.reshape((batch * frames,) + tokens.shape[2:]).astype(self.dtype)
 
@@ -181,6 +181,7 @@ class Aggregator(nnx.Module):
         kept_out, all_out, stats = run_alternating(
             self.frame_blocks, self.global_blocks, x, rope, layout, sparse, kept, keep_all_layers,
             skip=options.skip_layers, capture=options.capture, projections=projections,
+            parallel=options.parallel,
         )
         capture = stats.pop("capture", None)
 
@@ -349,7 +350,8 @@ class VGGT(nnx.Module):
                 continue
             feats = [layers[i][:, :, ps:].reshape((b * s, -1, layers[i].shape[-1])) for i in head.cfg.layers]
             run = functools.partial(head, image_hw=(h, w))
-            pred, conf = chunked_map(lambda f, run=run: run(list(f)), tuple(feats), cfg.frames_chunk_size)
+            pred, conf = chunked_map(lambda f, run=run: run(list(f)), tuple(feats), cfg.frames_chunk_size,
+                                     options.mesh)
             out[name] = pred.reshape((b, s) + pred.shape[1:])
             out[conf_name] = conf.reshape((b, s) + conf.shape[1:])
         if query_points is not None:
