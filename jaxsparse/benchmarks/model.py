@@ -158,17 +158,8 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
             stats = jax.device_get(out["attention_stats"])
             block_sparsity = float(np.mean(stats["block_sparsity"]))
             record = {
-                "model": name,
+                **_run_header(args, model, rho, sparse),
                 "part": part,
-                "preset": getattr(args, "preset", None) or ("checkpoint" if args.checkpoint else "default"),
-                "dtype": str(compute_dtype(cfg.dtype)),
-                "frames": args.frames,
-                "height": args.height,
-                "width": args.width,
-                "tokens": model.token_count(args.frames, (args.height, args.width)),
-                "sparsity": rho,
-                "cdf_threshold": args.cdf_threshold,
-                "backend": "dense" if sparse is None else args.backend,
                 "seconds": seconds,
                 "compile_seconds": compile_seconds,
                 "peak_bytes": _peak_bytes(compiled),
@@ -190,6 +181,22 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
     return records
 
 
+def _run_header(args: argparse.Namespace, model: Any, rho: float | None, sparse: Any) -> dict[str, Any]:
+    """The fields every `bench model` record starts with: what ran, at which size and sparsity."""
+    return {
+        "model": args.model,
+        "preset": getattr(args, "preset", None) or ("checkpoint" if args.checkpoint else "default"),
+        "dtype": str(compute_dtype(model.cfg.dtype)),
+        "frames": args.frames,
+        "height": args.height,
+        "width": args.width,
+        "tokens": model.token_count(args.frames, (args.height, args.width)),
+        "sparsity": rho,
+        "cdf_threshold": args.cdf_threshold,
+        "backend": "dense" if sparse is None else args.backend,
+    }
+
+
 def _breakdown_records(args: argparse.Namespace, model: Any, images: jax.Array, rhos: list) -> list[dict[str, Any]]:
     from jaxsparse.api import sparse_config
     from jaxsparse.benchmarks import breakdown
@@ -198,19 +205,7 @@ def _breakdown_records(args: argparse.Namespace, model: Any, images: jax.Array, 
     for rho in rhos:
         sparse = sparse_config(rho, args.cdf_threshold, args.backend)
         record = breakdown.breakdown(model, images, sparse, repeats=args.repeats)
-        records.append({
-            "model": args.model,
-            "preset": args.preset or ("checkpoint" if args.checkpoint else "default"),
-            "dtype": str(compute_dtype(model.cfg.dtype)),
-            "frames": args.frames,
-            "height": args.height,
-            "width": args.width,
-            "tokens": model.token_count(args.frames, (args.height, args.width)),
-            "sparsity": rho,
-            "cdf_threshold": args.cdf_threshold,
-            "backend": "dense" if sparse is None else args.backend,
-            **record,
-        })
+        records.append({**_run_header(args, model, rho, sparse), **record})
         print(f"[bench model --breakdown] {args.model} rho={rho}\n{breakdown.table(record)}", file=sys.stderr)
     return records
 
