@@ -28,6 +28,9 @@ from tests import fixtures
 DEVICES = 8
 FRAMES = 16
 IMAGE_HW = (42, 70)  # 3 x 5 patches: 30 patches per device, a block of 64 or 128 straddles up to 5 devices
+# The model checks run 8 frames per device (120 patches: blocks still straddle devices). The memory estimate
+# is compared there: at 1-2 frames per device fixed temporaries it does not model are ~30% of the activations.
+MODEL_FRAMES = 64
 
 
 def _random(shape, seed):
@@ -125,7 +128,7 @@ def check_models(mesh) -> dict:
     program; HLO collectives and XLA's per-device memory analysis of the sharded programs."""
     configs = _model_configs()
     result = {}
-    images = jnp.asarray(np.random.default_rng(7).uniform(0, 1, (1, FRAMES) + IMAGE_HW + (3,)), jnp.float32)
+    images = jnp.asarray(np.random.default_rng(7).uniform(0, 1, (1, MODEL_FRAMES) + IMAGE_HW + (3,)), jnp.float32)
     # dense and sparse global layers in one program (one scan per run of layers of one mode)
     runs = {"vggt": (SparseConfig(sparsity=0.5, layers=(2, 3)), ("ring",)),
             "pi3": (SparseConfig(sparsity=0.9, cdf_threshold=0.5, layers=(1, 2)), ("allgather",))}
@@ -151,9 +154,9 @@ def check_models(mesh) -> dict:
             analysis = executable.memory_analysis()
             entry["xla_bytes"] = int(analysis.argument_size_in_bytes + analysis.output_size_in_bytes
                                      + analysis.temp_size_in_bytes)
-            entry["estimate_bytes"] = memory.estimate(cfg, FRAMES, IMAGE_HW, config.sparsity, devices=DEVICES,
+            entry["estimate_bytes"] = memory.estimate(cfg, MODEL_FRAMES, IMAGE_HW, config.sparsity, devices=DEVICES,
                                                       sequence_parallel=variant).total
-            layout_tokens = model.token_count(FRAMES, IMAGE_HW)
+            layout_tokens = model.token_count(MODEL_FRAMES, IMAGE_HW)
             heads = cfg.num_heads
             entry["kv_elements"] = layout_tokens * cfg.embed_dim  # one full K (all frames, all heads)
             entry["heads"] = heads

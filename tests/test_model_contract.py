@@ -199,7 +199,7 @@ def test_contract_bfloat16_weights_are_cast_once_at_load(frames):
     # the same weights held in float32 give the same bf16 computation (the layer casts them anyway)
     upcast = models.init_random("toy", cfg, 0)
     for layer in (upcast.embed, upcast.global_blocks.attn.qkv, upcast.frame_blocks.mlp.fc1):
-        layer.kernel[...] = layer.kernel[...].astype(jax.numpy.float32)
+        layer.kernel.set_value(layer.kernel[...].astype(jax.numpy.float32))  # a new array, not a scatter
     a = api.run_model(model, frames[None])["tokens"]
     b = api.run_model(upcast, frames[None])["tokens"]
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
