@@ -327,8 +327,10 @@ class VGGT(nnx.Module):
         keep_all_layers = options.keep_all_layers
         check_images(images, cfg.patch_size)
         b, s, h, w, _ = images.shape
-        if query_points is not None and self.track_head is None:
-            raise ValueError("query_points: this model has no track head (config track_head=None)")
+        if query_points is not None:
+            if self.track_head is None:
+                raise ValueError("query_points: this model has no track head (config track_head=None)")
+            images_lib.validate_query_points(query_points, (h, w), batch=b)  # before the aggregator runs
         agg = self.aggregator(images, options, projections)
         layers = agg["layers"]
         out: dict[str, Any] = {"attention_stats": agg["attention_stats"]}
