@@ -47,7 +47,8 @@ def load_model(
     "vggt-1b", "pi3") for randomly initialized weights (benchmarks and smoke tests only).
     model: the expected architecture (a registered name, `jaxsparse.models.names()`); a checkpoint of
         another model is an error.
-    dtype: compute dtype override ("float32", "bfloat16", "float64"); parameters stay float32.
+    dtype: compute dtype override ("float32", "bfloat16", "float64"); layers computing in bfloat16 keep their
+        weights in bfloat16 (norms, tokens and float32 heads stay float32).
     """
     from jaxsparse.convert import ConversionError, load_converted
 

@@ -67,12 +67,21 @@ def _model_name(cfg: Any) -> str:
 
 @functools.lru_cache(maxsize=16)
 def _parameter_sizes(name: str, cfg: Any) -> tuple[tuple[str, int], ...]:
-    shapes = models.flat_shapes(models.abstract_model(name, cfg))
-    return tuple((key, int(np.prod(s.shape)) * np.dtype(s.dtype).itemsize) for key, s in shapes.items())
+    model = models.abstract_model(name, cfg)
+    stored = models.low_precision_weights(model)  # bfloat16 layers keep bfloat16 weights once loaded
+    return tuple((key, int(np.prod(s.shape)) * np.dtype(stored.get(key, s.dtype)).itemsize)
+                 for key, s in models.flat_shapes(model).items())
 
 
 def _parameter_bytes(name: str, cfg: Any, tracking: bool) -> int:
     return sum(size for key, size in _parameter_sizes(name, cfg) if tracking or not key.startswith("track_head."))
+
+
+def _with_dtype(cfg: Any, dtype: str | None) -> Any:
+    """The config a model loaded with `dtype` has (`load_model(..., dtype=)` replaces the config's)."""
+    if dtype is None or not dataclasses.is_dataclass(cfg) or not hasattr(cfg, "dtype"):
+        return cfg
+    return dataclasses.replace(cfg, dtype=dtype)
 
 
 def _itemsize(dtype: str | None, cfg: Any) -> int:
@@ -163,7 +172,7 @@ def estimate(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity
                                                               attention)
     cameras = per_device * (12 + 9) * 4
     return MemoryEstimate(
-        parameters=_parameter_bytes(name, model_config, tracking),
+        parameters=_parameter_bytes(name, _with_dtype(model_config, dtype), tracking),
         inputs=per_device * height * width * 3 * 4,
         outputs=per_device * height * width * _FIELD_CHANNELS * 4 + cameras,
         activations=int(activations),

@@ -220,6 +220,25 @@ def check_refusals(mesh) -> dict:
     return messages
 
 
+def check_bench(mesh) -> dict:
+    """`bench model --devices 2` (compile-only per-device table) on the toy model, float32 and bfloat16."""
+    import argparse
+
+    from jaxsparse.benchmarks import model as bench
+    from tests import toy_model  # noqa: F401 -- registers "toy"
+
+    table = {}
+    for dtype in ("float32", "bfloat16"):
+        parser = argparse.ArgumentParser()
+        bench.add_arguments(parser)
+        args = parser.parse_args(["--model", "toy", "--random-init", "--devices", "2", "--frame-counts", "2,4",
+                                  "--height", "28", "--width", "42", "--sparsity", "0.5", "--dtype", dtype])
+        keys = ("frames", "devices", "sequence_parallel", "peak_bytes_per_device", "argument_bytes_per_device",
+                "estimate_bytes_per_device")
+        table[dtype] = [{k: r[k] for k in keys} for r in bench.run(args)]
+    return table
+
+
 def _cli_refusal() -> str:
     """What `jaxsparse reconstruct --devices 8` prints for 12 frames (exit code and stderr)."""
     import contextlib
@@ -247,7 +266,7 @@ def main(path: str) -> None:
     results = {"device_count": jax.device_count(), "jax": jax.__version__}
     mesh = sharding.frames_mesh(DEVICES) if jax.device_count() >= DEVICES else None
     for name, check in (("masks", check_masks), ("attention", check_attention), ("refusals", check_refusals),
-                        ("frame_parallel", check_frame_parallel), ("models", check_models)):
+                        ("frame_parallel", check_frame_parallel), ("models", check_models), ("bench", check_bench)):
         try:
             results[name] = check(mesh)
         except Exception:  # reported by the test that reads this check

@@ -21,7 +21,9 @@ def main(coordinator: str, process_id: int, path: str) -> None:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     except (AttributeError, ValueError):
         pass
-    jax.distributed.initialize(coordinator_address=coordinator, num_processes=2, process_id=process_id)
+    # a loaded CI machine can starve a process of CPU for minutes while the other compiles: generous heartbeats
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=2, process_id=process_id,
+                               initialization_timeout=600, heartbeat_timeout_seconds=600)
     import jaxsparse
     from jaxsparse import models, sharding
     from jaxsparse.layers import DinoConfig

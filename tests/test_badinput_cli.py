@@ -190,7 +190,7 @@ def test_badinput_cli_failing_writer_keeps_the_previous_output(scene, tmp_path, 
 
 
 INTERRUPT = textwrap.dedent("""
-    import os, signal, sys
+    import signal, sys, time
     sys.path.insert(0, {repo!r})
     from plyfile import PlyData
     from tests import toy_model  # registers the toy model
@@ -199,8 +199,11 @@ INTERRUPT = textwrap.dedent("""
     def interrupted(self, stream):  # a real SIGINT in the middle of writing points.ply
         stream.write(b"ply\\nformat binary_little_endian 1.0\\n")
         stream.flush()
-        os.kill(os.getpid(), signal.SIGINT)
-        signal.pause()
+        # to this thread: a process-wide kill may be taken by one of XLA's threads, after which a pause()
+        # here would wait forever (seen under heavy load); the sleep loop lets Python run the handler
+        signal.raise_signal(signal.SIGINT)
+        while True:
+            time.sleep(0.05)
 
     PlyData.write = interrupted
     sys.exit(main(sys.argv[1:]))

@@ -60,6 +60,14 @@ def test_memory_estimate_parts_and_arguments():
     assert one.parameters == four.parameters and four.activations > one.activations and four.inputs == 4 * one.inputs
     assert memory.estimate(cfg, 4, (126, 126), tracking=True).parameters > four.parameters  # the track head
     assert memory.estimate(cfg, 4, (126, 126), dtype="bfloat16").activations < four.activations
+    # a bfloat16 run holds the weights of its bfloat16 layers in bfloat16: exactly the bytes of the loaded model
+    loaded = jaxsparse.load_model(None, model="vggt", preset="small", dtype="bfloat16")
+    held = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(nnx.state(loaded)))
+    assert memory.estimate(cfg, 4, (126, 126), dtype="bfloat16", tracking=True).parameters == held
+    assert held < memory.estimate(cfg, 4, (126, 126), tracking=True).parameters  # float32 weights
+    # the abstract state the compile-only benchmarks lower with holds the same dtypes
+    _, abstract = models.abstract_loaded("vggt", dataclasses.replace(cfg, dtype="bfloat16"))
+    assert [x.dtype for x in jax.tree.leaves(abstract)] == [x.dtype for x in jax.tree.leaves(nnx.state(loaded))]
     split = memory.estimate(cfg, 4, (126, 126), devices=2)
     assert split.parameters == four.parameters and split.inputs == four.inputs // 2
     with pytest.raises(ValueError, match="frames: expected a positive int, got 0"):

@@ -105,6 +105,23 @@ def test_shard_memory_estimate_matches_xla(checks):
     assert entry["estimate_bytes"] == pytest.approx(entry["xla_bytes"], rel=0.15), entry
 
 
+def test_shard_bench_memory_table(checks):
+    """Compile-only table: every (frames, devices, variant); the bfloat16 program takes its weights in
+    bfloat16, as a loaded model holds them (fewer argument bytes; on this toy the peak itself is not
+    lower: bf16 conversions add temporaries); the per-device peak falls when the frames split."""
+    table = _section(checks, "bench")
+    keys = [(r["frames"], r["devices"], r["sequence_parallel"]) for r in table["float32"]]
+    assert keys == [(2, 1, None), (4, 1, None), (2, 2, "allgather"), (2, 2, "ring"), (4, 2, "allgather"),
+                    (4, 2, "ring")], keys
+    assert keys == [(r["frames"], r["devices"], r["sequence_parallel"]) for r in table["bfloat16"]]
+    for f32, bf16 in zip(table["float32"], table["bfloat16"], strict=True):
+        assert 0 < bf16["argument_bytes_per_device"] < f32["argument_bytes_per_device"], (f32, bf16)
+        assert bf16["peak_bytes_per_device"] > 0
+        assert 0 < bf16["estimate_bytes_per_device"] < f32["estimate_bytes_per_device"], (f32, bf16)
+    by_key = {(r["frames"], r["devices"], r["sequence_parallel"]): r["peak_bytes_per_device"] for r in table["float32"]}
+    assert by_key[(4, 2, "ring")] < by_key[(4, 1, None)]
+
+
 def test_shard_refusals(checks):
     messages = _section(checks, "refusals")
     assert "12 frames do not divide over 8 devices; pass a multiple of 8 frames (e.g. 8 or 16)" in messages["frames"]
@@ -157,7 +174,11 @@ def test_shard_multiprocess_matches_single_process(tmp_path):
                                str(tmp_path / f"result{i}.json")], cwd=REPO,
                               env={**os.environ, "JAX_PLATFORMS": "cpu"}, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for i in range(2)]
-    outputs = [p.communicate(timeout=300) for p in procs]
+    try:  # each process compiles two programs: ~55 s on a quiet 2-core machine, minutes under CI's load
+        outputs = [p.communicate(timeout=900) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
     for i, (p, (_, err)) in enumerate(zip(procs, outputs, strict=True)):
         assert p.returncode == 0, f"process {i}: {err[-4000:]}"
     for i in range(2):

@@ -225,7 +225,7 @@ def memory_table(args: argparse.Namespace, rhos: list[float | None]) -> list[dic
     counts = [int(f) for f in (args.frame_counts or str(args.frames)).split(",") if f.strip()]
     if not counts or min(counts) < 1:
         raise ValueError(f"--frame-counts: expected a comma list of positive integers, got {args.frame_counts!r}")
-    graphdef, state = nnx.split(models.abstract_model(name, cfg))
+    graphdef, state = models.abstract_loaded(name, cfg)  # bfloat16 weights as a loaded model holds them
     device_counts = [d for d in (2**i for i in range(11)) if d <= args.devices]
     records = []
     for devices in device_counts:
@@ -246,12 +246,15 @@ def memory_table(args: argparse.Namespace, rhos: list[float | None]) -> list[dic
                     compiled = _forward.lower(graphdef, placed, images, {}, options=options, fields=True).compile()
                     seconds = time.perf_counter() - start
                     peak = _peak_bytes(compiled)
+                    analysis = compiled.memory_analysis()
+                    arguments = None if analysis is None else int(analysis.argument_size_in_bytes)
                     estimate = memory.estimate(cfg, frames, (args.height, args.width), rho, args.dtype,
                                                devices=devices, sequence_parallel=variant).total
                     records.append({
                         "model": name, "preset": preset, "dtype": str(compute_dtype(cfg.dtype)), "frames": frames,
                         "height": args.height, "width": args.width, "sparsity": rho, "devices": devices,
                         "sequence_parallel": variant if devices > 1 else None, "peak_bytes_per_device": peak,
+                        "argument_bytes_per_device": arguments,
                         "estimate_bytes_per_device": estimate,
                         "estimate_error": None if not peak else estimate / peak - 1, "compile_seconds": seconds,
                     })

@@ -33,6 +33,7 @@ __all__ = [
     "ModelConfig",
     "ModelSpec",
     "ReconstructionModel",
+    "abstract_loaded",
     "abstract_model",
     "config_from_dict",
     "flat_shapes",
@@ -140,6 +141,17 @@ def low_precision_weights(model: nnx.Module) -> dict[str, Any]:
                     if getattr(node, leaf, None) is not None:
                         out[_key(tuple(path) + (leaf,))] = jnp.dtype(node.dtype)
     return out
+
+
+def abstract_loaded(name: str, cfg: Any) -> tuple[Any, nnx.State]:
+    """(graph definition, abstract state) of the model as `model_from_flat` holds it: the weights of
+    bfloat16 / float16 layers in that dtype, everything else float32. Nothing is allocated."""
+    model = abstract_model(name, cfg)
+    compute = low_precision_weights(model)
+    graphdef, state = nnx.split(model)
+    leaves = {k: jax.ShapeDtypeStruct(s.shape, compute.get(k, s.dtype)) for k, s in flat_shapes(model).items()}
+    nnx.replace_by_pure_dict(state, _unflatten(leaves))
+    return graphdef, state
 
 
 def model_from_flat(name: str, cfg: Any, flat: dict[str, Any]) -> nnx.Module:
