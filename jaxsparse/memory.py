@@ -29,6 +29,7 @@ import os
 from typing import Any
 
 import numpy as np
+from flax import nnx
 
 from jaxsparse import models
 
@@ -67,10 +68,9 @@ def _model_name(cfg: Any) -> str:
 
 @functools.lru_cache(maxsize=16)
 def _parameter_sizes(name: str, cfg: Any) -> tuple[tuple[str, int], ...]:
-    model = models.abstract_model(name, cfg)
-    stored = models.low_precision_weights(model)  # bfloat16 layers keep bfloat16 weights once loaded
-    return tuple((key, int(np.prod(s.shape)) * np.dtype(stored.get(key, s.dtype)).itemsize)
-                 for key, s in models.flat_shapes(model).items())
+    graphdef, state = models.abstract_loaded(name, cfg)  # bfloat16 layers keep bfloat16 weights once loaded
+    shapes = models.flat_shapes(nnx.merge(graphdef, state))
+    return tuple((key, int(np.prod(s.shape)) * np.dtype(s.dtype).itemsize) for key, s in shapes.items())
 
 
 def _parameter_bytes(name: str, cfg: Any, tracking: bool) -> int:

@@ -76,8 +76,9 @@ def theoretical_speedup(frames: int, tokens_per_frame: int, rho: float, layout: 
     return total(0.0) / total(rho)
 
 
-def _peak_bytes(compiled) -> int | None:
-    analysis = compiled.memory_analysis()
+def _peak_bytes(compiled_or_analysis) -> int | None:
+    """Arguments + outputs + temporaries of XLA's memory analysis (of a compiled program, or the analysis)."""
+    analysis = getattr(compiled_or_analysis, "memory_analysis", lambda: compiled_or_analysis)()
     if analysis is None:
         return None
     return int(analysis.temp_size_in_bytes + analysis.argument_size_in_bytes + analysis.output_size_in_bytes)
@@ -245,8 +246,8 @@ def memory_table(args: argparse.Namespace, rhos: list[float | None]) -> list[dic
                     start = time.perf_counter()
                     compiled = _forward.lower(graphdef, placed, images, {}, options=options, fields=True).compile()
                     seconds = time.perf_counter() - start
-                    peak = _peak_bytes(compiled)
                     analysis = compiled.memory_analysis()
+                    peak = _peak_bytes(analysis)
                     arguments = None if analysis is None else int(analysis.argument_size_in_bytes)
                     estimate = memory.estimate(cfg, frames, (args.height, args.width), rho, args.dtype,
                                                devices=devices, sequence_parallel=variant).total
