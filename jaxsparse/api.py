@@ -301,7 +301,7 @@ def reconstruct(
         sharding.check_frames(len(prepared), devices)
     needed = memory.check(module.cfg, len(prepared), prepared.image_size_hw, sparsity,
                           tracking="query_points" in device_inputs, devices=devices,
-                          sequence_parallel=sequence_parallel)
+                          sequence_parallel=sequence_parallel, cdf_threshold=cdf_threshold)
     report("preprocess", time.perf_counter() - clock)
     batch = jnp.asarray(prepared.images[None])
     options = ForwardOptions(sparse=sparse, mesh=mesh, sequence_parallel=needed.sequence_parallel or "allgather")

@@ -19,6 +19,7 @@ import numpy as np
 from flax import nnx
 
 from jaxsparse import attention as attn_lib
+from jaxsparse.kernels.common import from_bits, to_bits
 
 Array = jax.Array
 PARAM_DTYPE = jnp.float32
@@ -279,6 +280,14 @@ def layer_of(stack: nnx.Module, index: int) -> nnx.Module:
     return nnx.merge(graphdef, jax.tree.map(lambda a: a[index], state))
 
 
+def update_slot(buffer: Array, value: Array, slot: Array, write: Array | bool = True) -> Array:
+    """`buffer[slot] = value` where `write` (else unchanged), in place also for 16-bit floats (see `to_bits`)."""
+    bits, new = to_bits(buffer), to_bits(value.astype(buffer.dtype))
+    current = jax.lax.dynamic_index_in_dim(bits, slot, keepdims=False)
+    bits = jax.lax.dynamic_update_index_in_dim(bits, jnp.where(write, new, current), slot, 0)
+    return from_bits(bits, buffer)
+
+
 def scan_stack(
     stacks: nnx.Module | tuple[nnx.Module, ...],
     carry: Any,
@@ -300,18 +309,18 @@ def scan_stack(
     states = tuple(slice_layers(state, start, stop) for _, state in splits)
 
     def body(c, inputs):
-        layer_states, x = inputs
+        layer_states, x = from_bits(inputs, (states, xs))
         layers = tuple(nnx.merge(g, st) for (g, _), st in zip(splits, layer_states, strict=True))
         return step(layers[0] if single else layers, c, x)
 
-    return jax.lax.scan(body, carry, (states, xs))
+    return jax.lax.scan(body, carry, to_bits((states, xs)))
 
 
-def run_blocks(stack: nnx.Module, x: Array, rope: Rope2D | None = None) -> Array:
-    """Plain dense stack of `Block`s over x `[N, T, C]`."""
+def run_blocks(stack: nnx.Module, x: Array, rope: Rope2D | None = None, attend: AttendFn = dense_attend) -> Array:
+    """Plain dense stack of `Block`s over x `[N, T, C]` (`attend`: the attention, e.g. frame-local on a mesh)."""
 
     def step(block, h, _):
-        h, _ = block(h, rope)
+        h, _ = block(h, rope, attend)
         return h, None
 
     x, _ = scan_stack(stack, x, step)
@@ -362,6 +371,7 @@ def run_alternating(
     """
     rounds = jax.tree.leaves(nnx.state(frame_blocks))[0].shape[0]
     heads = global_blocks.attn.num_heads
+    frame_attend = dense_attend if parallel is None else parallel.frame_attention(layout.frames)
     check_layer_projections(projections, rounds, heads, x.shape[-1] // heads, sparse)
     slot = np.array([kept.index(i) if i in kept else 0 for i in range(rounds)], np.int32)
     is_kept = np.array([i in kept for i in range(rounds)])
@@ -402,7 +412,7 @@ def run_alternating(
             frame_block, global_block = blocks
             tokens, kept_buf, cap_buf = carry
             layer_slot, keep, skipped, is_captured, cap_slot, projection = xs
-            frame_out, _ = frame_block(tokens, rope)
+            frame_out, _ = frame_block(tokens, rope, frame_attend)
             observe = observe_layer(is_captured, projection) if observe_layer is not None else None
             uses_projection = layer_sparse is not None and layer_sparse.projections
             global_attend = attn_lib.frames_global_attention(layout, layer_sparse, observe,
@@ -431,8 +441,7 @@ def run_alternating(
 
                 cap_buf = jax.tree.map(write, cap_buf, layer_capture)
             out = jnp.concatenate([frame_out, tokens], axis=-1)
-            current = jax.lax.dynamic_index_in_dim(kept_buf, layer_slot, keepdims=False)
-            kept_buf = jax.lax.dynamic_update_index_in_dim(kept_buf, jnp.where(keep, out, current), layer_slot, 0)
+            kept_buf = update_slot(kept_buf, out, layer_slot, keep)
             return (tokens, kept_buf, cap_buf), (stats, out if keep_all else None)
 
         return step
@@ -573,8 +582,8 @@ class DinoEncoder(nnx.Module):
         regs = jnp.broadcast_to(self.register_tokens[...].astype(x.dtype), (n,) + self.register_tokens.shape[1:])
         return jnp.concatenate([x[:, :1], regs, x[:, 1:]], axis=1)
 
-    def __call__(self, images: Array) -> Array:
-        x = run_blocks(self.blocks, self.tokens_in(images))
+    def __call__(self, images: Array, attend: AttendFn = dense_attend) -> Array:
+        x = run_blocks(self.blocks, self.tokens_in(images), attend=attend)
         return self.norm(x)[:, 1 + self.cfg.num_register_tokens :]
 
 

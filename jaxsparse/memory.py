@@ -6,10 +6,11 @@ reports for the compiled forward of `jaxsparse.api` (arguments + outputs + tempo
 - parameters: exact, from the abstract model (no memory allocated); parameters the run does not read
   (VGGT's track head without query points) are pruned by jit and not counted;
 - inputs and outputs: exact sizes of the images and the `Reconstruction` fields;
-- activations: the live set at the peak, per model from its shapes. For VGGT on CPU the peak lies
-  in the DPT heads, at full resolution for one chunk of frames, while the aggregator layers the heads
-  read are kept; global attention is memory-bounded in every backend (dense kernels chunk their
-  logits; the sparse backends hold one query block's keys at a time), so sparsity changes little.
+- activations: the live set at the peak, per model from its shapes: the aggregator layers the heads
+  read (kept in the compute dtype) plus the largest of one block's working set, a global attention's
+  (with the block mask of a sparse layer, O(blocks^2) but 5 bytes a block pair) and the DPT heads' (one
+  chunk of frames at full resolution). Attention logits are bounded in every backend (dense kernels
+  chunk them; the sparse backends hold one query block's keys at a time).
 
 `devices` gives the per-device peak of a run over a mesh (`jaxsparse.sharding`): parameters are
 replicated, the frame-wise parts split over the devices, and the sequence-parallel global attention adds
@@ -28,6 +29,7 @@ import math
 import os
 from typing import Any
 
+import jax
 import numpy as np
 from flax import nnx
 
@@ -90,14 +92,41 @@ def _itemsize(dtype: str | None, cfg: Any) -> int:
     return np.dtype(compute_dtype(dtype or getattr(cfg, "dtype", "float32"))).itemsize
 
 
-def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int, attention: int = 0) -> int:
-    """Live bytes at the peak of VGGT's forward (calibrated on XLA CPU, see tests/test_memory.py);
-    `attention`: what a sequence-parallel global attention adds to a block's working set."""
+def _work_itemsize(itemsize: int, platform: str) -> int:
+    """Bytes per element of the working set: XLA CPU computes 16-bit floats in float32 (only what is held
+    across layers, the kept layers and the residual stream between blocks, stays 16-bit)."""
+    return 4 if platform == "cpu" and itemsize == 2 else itemsize
+
+
+def _mask_bytes(cfg: Any, tokens: int, query_tokens: int, kept_share: float | None) -> int:
+    """The block mask of one sparse global layer: the bool map and the int32 indices (`kept_share` x nK per
+    row) for the local query blocks against all key blocks, plus the float32 working set of one row chunk."""
+    if kept_share is None:  # dense
+        return 0
+    from jaxsparse.kernels.mask import MASK_CHUNK_BYTES
+
+    heads = getattr(cfg, "num_heads", 16)
+    rows, key_blocks = -(-query_tokens // 128), -(-tokens // 64)
+    pairs = heads * rows * key_blocks
+    return int(pairs * (1 + 4 * kept_share)) + 4 * min(MASK_CHUNK_BYTES, 4 * pairs)  # scores, probs, sort, counts
+
+
+def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int, attention: int = 0, *,
+                      platform: str = "cpu", kept_share: float | None = None,
+                      sequence_frames: int | None = None) -> int:
+    """Live bytes at the peak of VGGT's forward on one device holding `frames` frames (calibrated on XLA CPU,
+    see tests/test_memory.py); `attention`: what a sequence-parallel global attention adds to a block's
+    working set; `sequence_frames`: frames of the whole sequence (the mask's key blocks span them)."""
     p = cfg.patch_size
     grid = (height // p) * (width // p)
     tokens = frames * (cfg.num_special + grid)
+    work = _work_itemsize(itemsize, platform)
     kept = len(cfg.kept_layers()) * tokens * 2 * cfg.embed_dim * itemsize  # what the heads read
-    block = 12 * tokens * cfg.embed_dim * itemsize  # one block's working set (qkv, MLP hidden, residual)
+    block = 12 * tokens * cfg.embed_dim * work  # one block's working set (qkv, MLP hidden, residual)
+    # a global attention: the local q/k/v, what the sequence-parallel variant holds of the others' K/V
+    # (`attention`) and a sparse layer's block mask
+    mask = _mask_bytes(cfg, (sequence_frames or frames) * grid, frames * grid, kept_share)
+    global_attention = 3 * tokens * cfg.embed_dim * work + attention + mask
     chunk = min(frames, cfg.frames_chunk_size)
     heads = 0
     for head in (cfg.depth_head, cfg.point_head):
@@ -108,14 +137,33 @@ def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: 
         fused = chunk * (8 * height // p) * (8 * width // p) * head.features * head_bytes  # at 8x the patch grid
         heads = max(heads, full + fused)  # the heads run one after the other
     # (the geometry of the fields runs after the heads' buffers are freed; the fields are the outputs)
-    return kept + max(block + attention, heads) + CPU_ATTENTION_BUDGET
+    return kept + max(block, global_attention, heads) + CPU_ATTENTION_BUDGET
 
 
-def _generic_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int, attention: int = 0) -> int:
+def _generic_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int, attention: int = 0, *,
+                         platform: str = "cpu", kept_share: float | None = None,
+                      sequence_frames: int | None = None) -> int:
     """Transformer over all tokens: a block's working set plus full-resolution fields."""
     p = cfg.patch_size
     tokens = frames * (1 + (height // p) * (width // p))
-    return 12 * tokens * _width(cfg) * itemsize + attention + frames * height * width * _FIELD_CHANNELS * 4
+    work = _work_itemsize(itemsize, platform)
+    mask = _mask_bytes(cfg, (sequence_frames or frames) * (height // p) * (width // p),
+                       frames * (height // p) * (width // p), kept_share)
+    return (12 * tokens * _width(cfg) * work + attention + mask + frames * height * width * _FIELD_CHANNELS * 4)
+
+
+@functools.lru_cache(maxsize=16)
+def _stacked_half_bytes(name: str, cfg: Any) -> int:
+    """Bytes of the 16-bit weights of stacked layers (`layers.create_stack`): XLA CPU holds a copy of each
+    stack while its loop runs (the bits the loop slices, `kernels.common.to_bits`)."""
+    graphdef, state = models.abstract_loaded(name, cfg)
+    total = 0
+    for _, node in nnx.iter_graph(nnx.merge(graphdef, state)):
+        if isinstance(node, nnx.Module) and getattr(node, "stacked_layers", None):
+            for leaf in jax.tree.leaves(nnx.state(node)):
+                if np.dtype(leaf.dtype).itemsize == 2 and jax.numpy.issubdtype(leaf.dtype, jax.numpy.floating):
+                    total += int(np.prod(leaf.shape)) * 2
+    return total
 
 
 def _width(cfg: Any) -> int:
@@ -130,9 +178,10 @@ def sequence_parallel_bytes(model_config: Any, frames: int, image_hw: tuple[int,
                             variant: str) -> int:
     """Bytes a sequence-parallel global attention adds per device to one block's working set.
 
-    allgather: the all-gathered K and V of every frame and their special/patch split (4 x T x C);
+    allgather: the all-gathered K and V of every frame, heads-major for the patch and the special
+    queries' kernels (4 x T x C);
     ring: the K/V shard being used, the one arriving, their heads-major copies and the float32
-    accumulator of the local queries (about 7 x T/devices x C). Mask prediction adds O(blocks x C).
+    accumulator of the local queries (about 7 x T/devices x C). In the dot dtype (`itemsize`).
     """
     p = model_config.patch_size
     tokens = frames * (getattr(model_config, "num_special", 1) + (image_hw[0] // p) * (image_hw[1] // p))
@@ -149,15 +198,27 @@ def sequence_parallel_bytes(model_config: Any, frames: int, image_hw: tuple[int,
 
 def estimate(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity: float | None = None,
              dtype: str | None = None, *, devices: int = 1, tracking: bool = False,
-             sequence_parallel: str = "allgather") -> MemoryEstimate:
+             sequence_parallel: str = "allgather", platform: str | None = None,
+             cdf_threshold: float | None = None) -> MemoryEstimate:
     """Estimated peak bytes per device of one forward of `frames` images of `image_hw` (preprocessed size).
 
-    sparsity: rho of the run (None: CDF rule or dense); it does not change the CPU peak of the
-    backends today, and is part of the signature for backends whose peak depends on it.
+    sparsity, cdf_threshold: the selection rule of the run (rho 0 and no tau: dense; rho None: the CDF
+    rule alone); a sparse run adds the block mask (its bool map and indices: a row holds 1 - rho of the
+    key blocks under the ratio rule alone, up to all of them with a CDF threshold), not attention logits
+    (every backend bounds those, module docstring).
     dtype: compute dtype (None: the config's). devices: frames split over that many devices
     (parameters replicated), global attention by `sequence_parallel` ("allgather" | "ring").
+    platform: "cpu" or an accelerator ("gpu", "tpu"); None: `jax.default_backend()`. On CPU, XLA
+    computes 16-bit floats in float32 and holds the bits of each 16-bit layer stack once more; the
+    accelerator figures are the same model without those (not measured on one yet).
     """
-    del sparsity  # every backend bounds its attention memory (module docstring)
+    platform = jax.default_backend() if platform is None else str(platform)
+    if sparsity is not None and sparsity == 0 and cdf_threshold is None:
+        kept_share = None  # the dense model
+    elif cdf_threshold is None and sparsity is not None:
+        kept_share = 1 - float(sparsity)
+    else:
+        kept_share = 1.0
     if not isinstance(frames, int | np.integer) or frames < 1:
         raise ValueError(f"frames: expected a positive int, got {frames!r}")
     if not isinstance(devices, int | np.integer) or devices < 1:
@@ -166,10 +227,14 @@ def estimate(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity
     name = _model_name(model_config)
     itemsize = _itemsize(dtype, model_config)
     per_device = math.ceil(frames / devices)
-    attention = sequence_parallel_bytes(model_config, frames, (height, width), itemsize, int(devices),
-                                        sequence_parallel)
-    activations = ACTIVATIONS.get(name, _generic_activations)(model_config, per_device, height, width, itemsize,
-                                                              attention)
+    # the kernels' heads-major K/V copies are in the dot dtype: float32 for 16-bit inputs on XLA CPU
+    attention = sequence_parallel_bytes(model_config, frames, (height, width), _work_itemsize(itemsize, platform),
+                                        int(devices), sequence_parallel)
+    activations = ACTIVATIONS.get(name, _generic_activations)(
+        model_config, per_device, height, width, itemsize, attention, platform=platform, kept_share=kept_share,
+        sequence_frames=int(frames))
+    if platform == "cpu":
+        activations += _stacked_half_bytes(name, _with_dtype(model_config, dtype))
     cameras = per_device * (12 + 9) * 4
     return MemoryEstimate(
         parameters=_parameter_bytes(name, _with_dtype(model_config, dtype), tracking),
@@ -212,7 +277,7 @@ def _gib(value: int) -> str:
 
 def check(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity: float | None = None,
           dtype: str | None = None, *, tracking: bool = False, devices: int = 1,
-          sequence_parallel: str = "auto") -> MemoryEstimate:
+          sequence_parallel: str = "auto", cdf_threshold: float | None = None) -> MemoryEstimate:
     """The estimate, or `MemoryLimitError` when it exceeds SAFETY x the available memory, naming what fits.
 
     With `devices` > 1 the estimate is per device; `sequence_parallel` "auto" takes "allgather" when it
@@ -225,7 +290,7 @@ def check(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity: f
 
     def needs(count: int = frames, variant: str = variants[-1], on: int = devices, compute: str | None = dtype):
         return estimate(model_config, count, image_hw, sparsity, compute, devices=on, tracking=tracking,
-                        sequence_parallel=variant)
+                        sequence_parallel=variant, cdf_threshold=cdf_threshold)
 
     available, source = available_bytes()
     budget = int(SAFETY * available)
@@ -253,5 +318,6 @@ def check(model_config: Any, frames: int, image_hw: tuple[int, int], sparsity: f
         f"{_gib(needed.parameters)}, activations {_gib(needed.activations)}, inputs and outputs "
         f"{_gib(needed.inputs + needed.outputs)}), more than {SAFETY:g} x the {_gib(available)} available "
         f"({source}); what would fit: {'; '.join(advice)}; sparsity does not lower the peak (attention memory "
-        f"is bounded in every backend). Set {LIMIT_VARIABLE} (bytes) to override the limit."
+        f"is bounded in every backend; a sparse layer adds its block mask). Set {LIMIT_VARIABLE} (bytes) to override "
+        "the limit."
     )

@@ -114,6 +114,26 @@ class SequenceParallel:
     def devices(self) -> int:
         return mesh_devices(self.mesh)
 
+    def frame_attention(self, frames: int):
+        """`attend(q, k, v)` for rows `[B*S, T, H, D]` that are frames (S = `frames`, split over the mesh):
+        each device attends within its own frames. Under XLA's partitioner alone the dense kernel's loop
+        over (frame, head) pairs would all-gather every frame's q/k/v first (3 x T x C per layer)."""
+        spec = P(None, FRAMES_AXIS)
+
+        def attend(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+            rows = q.shape[0]
+            shape = (rows // frames, frames) + q.shape[1:]
+
+            def local(q, k, v):
+                flat = (-1,) + q.shape[2:]
+                return attn_lib.frame_attention(q.reshape(flat), k.reshape(flat), v.reshape(flat)).reshape(q.shape)
+
+            out = shard_map(local, self.mesh, in_specs=(spec, spec, spec), out_specs=spec)(
+                q.reshape(shape), k.reshape(shape), v.reshape(shape))
+            return out.reshape(q.shape), attn_lib.empty_stats()
+
+        return attend
+
 
 def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())

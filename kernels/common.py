@@ -54,6 +54,38 @@ def accumulation_dtype(dtype) -> jnp.dtype:
     return jnp.promote_types(dtype, jnp.float32)
 
 
+def _is_half(a) -> bool:
+    return jnp.issubdtype(a.dtype, jnp.floating) and jnp.dtype(a.dtype).itemsize == 2
+
+
+def to_bits(tree):
+    """bfloat16/float16 leaves as their uint16 bits (other leaves unchanged); `from_bits` undoes it.
+
+    XLA CPU computes every 16-bit float op in float32, slices and updates included: a dynamic slice of a
+    bfloat16 stack becomes a float32 copy of the whole stack (hoisted out of the loop), and the update
+    of a bfloat16 loop output a float32 round trip that copies the buffer. On the bits they are plain
+    integer moves. CPU only (the identity elsewhere).
+    """
+    if jax.default_backend() != "cpu":  # accelerators slice and update 16-bit floats natively
+        return tree
+    return jax.tree.map(lambda a: jax.lax.bitcast_convert_type(a, jnp.uint16) if _is_half(a) else a, tree)
+
+
+def from_bits(tree, like):
+    """Leaves of `tree` bitcast back to the dtypes of `like` (a tree of arrays or ShapeDtypeStructs)."""
+    def restore(a, ref):
+        return jax.lax.bitcast_convert_type(a, ref.dtype) if a.dtype == jnp.uint16 and _is_half(ref) else a
+
+    return jax.tree.map(restore, tree, like)
+
+
+def bits_map(f, xs):
+    """`jax.lax.map(f, xs)` with the 16-bit float leaves of `xs` and of the results carried as bits (`to_bits`)."""
+    item = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape[1:], a.dtype), xs)
+    result = jax.lax.map(lambda x: to_bits(f(from_bits(x, item))), to_bits(xs))
+    return from_bits(result, jax.eval_shape(f, item))
+
+
 def scaled_queries(q: jax.Array, scale: float) -> jax.Array:
     """q times the softmax scale, in q's dtype: the scale is folded into q once instead of into every logit."""
     return q * jnp.asarray(scale, q.dtype)

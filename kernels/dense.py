@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from jaxsparse.kernels.common import (
     accumulation_dtype,
     balanced_chunks,
+    bits_map,
     check_qkv,
     dot_dtype,
     online_softmax_step,
@@ -122,9 +123,9 @@ def chunked_attention(
             _, denom, out = carry
             return (out / denom[..., None]).astype(q.dtype)
 
-        return jax.lax.map(attend_tile, q_group)
+        return bits_map(attend_tile, q_group)
 
-    out = jax.lax.map(attend_group, (queries, keys, values))  # [groups, nq, G, q_tile, D]
+    out = bits_map(attend_group, (queries, keys, values))  # [groups, nq, G, q_tile, D]
     out = out.transpose(0, 2, 1, 3, 4).reshape(num_groups * group, num_q_tiles * q_tile, head_dim)
     return out[:pairs, :q_len].reshape(batch, heads, q_len, head_dim).transpose(0, 2, 1, 3)
 

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from jaxsparse.kernels.common import (
     accumulation_dtype,
     balanced_chunks,
+    bits_map,
     check_mask,
     check_qkv,
     check_sinks,
@@ -145,6 +146,6 @@ def gather_attention(
         _, denom, out = carry
         return safe_divide(out, denom).astype(q.dtype)
 
-    out = jax.lax.map(chunk, (jnp.arange(items), queries, flat_indices, counts))  # [items, C, bq, D]
+    out = bits_map(chunk, (jnp.arange(items), queries, flat_indices, counts))  # [items, C, bq, D]
     out = out.reshape(batch, heads, padded_q_blocks * block_q, head_dim)[:, :, :q_len]
     return out.transpose(0, 2, 1, 3)

@@ -162,13 +162,30 @@ def compact_indices(selected: jax.Array, counts: jax.Array, cap: int) -> jax.Arr
     Slots at and after the row's count repeat its last selected index (0 for an empty row).
     `counts` must be the number of True entries per row, at most `cap`.
     """
-    block = jnp.broadcast_to(jnp.arange(selected.shape[-1], dtype=jnp.int32), selected.shape)
-    # Each selected block goes to slot (number of selected blocks before it); the others are dropped.
-    slot = jnp.where(selected, jnp.cumsum(selected, axis=-1, dtype=jnp.int32) - 1, cap)
-    empty = jnp.zeros(selected.shape[:-1] + (cap,), jnp.int32)
-    indices = jnp.put_along_axis(empty, slot, block, axis=-1, inplace=False, mode="drop")
+    num_k = selected.shape[-1]
+    running = jnp.cumsum(selected, axis=-1, dtype=jnp.int32).reshape(-1, num_k)
+    # Slot c holds the first block whose running count reaches c + 1: a binary search per row, O(cap log nK)
+    # work and no index arrays (a scatter materialises 4 int32 indices per entry: 8 GiB at 512 frames).
+    wanted = jnp.arange(1, cap + 1, dtype=jnp.int32)
+    found = jax.vmap(lambda row: jnp.searchsorted(row, wanted, side="left"))(running)
+    indices = found.astype(jnp.int32).reshape(selected.shape[:-1] + (cap,))
     last = jnp.take_along_axis(indices, jnp.maximum(counts - 1, 0)[..., None], axis=-1)
+    last = jnp.where(counts[..., None] > 0, last, 0)
     return jnp.where(jnp.arange(cap, dtype=jnp.int32) < counts[..., None], indices, last)
+
+
+def first_in_rank_order(values: jax.Array, top_values: jax.Array, counts: jax.Array) -> jax.Array:
+    """Mask `[..., n]` of the first `counts` (>= 1) entries of `values` in `lax.top_k` order (descending, ties by
+    lower index first), given `top_values` `[..., cap]` = `lax.top_k(values, cap)[0]`, cap >= counts.
+
+    The entries above the counts-th value, then the lowest-index ties of it: the same set as scattering
+    `top_k`'s first `counts` indices, with elementwise work only.
+    """
+    threshold = jnp.take_along_axis(top_values, jnp.maximum(counts - 1, 0)[..., None], axis=-1)
+    above = values > threshold
+    tie = values == threshold
+    room = counts[..., None] - jnp.sum(above, axis=-1, keepdims=True, dtype=jnp.int32)
+    return above | (tie & (jnp.cumsum(tie, axis=-1, dtype=jnp.int32) <= room))
 
 
 def block_self_similarity(x: jax.Array, block: int) -> jax.Array:
@@ -271,40 +288,29 @@ def predict_block_mask(
     pooled_q = pool_blocks(q, block_q, pooling)  # [B, H, nQ, D]
     pooled_k = pool_blocks(k, block_k, pooling)  # [B, H, nK, D]
     num_k_blocks = pooled_k.shape[2]
-    scores = pooled_scores(pooled_q, pooled_k, w_q, w_k)
-    prob = jax.nn.softmax(scores, axis=-1)
-    ranked = prob
-    if selector == "sparge":
-        similar_q = block_self_similarity(q, block_q) > similarity_threshold  # [B, H, nQ]
-        similar_k = block_self_similarity(k, block_k) > similarity_threshold  # [B, H, nK]
-        masked = jnp.where(similar_k[:, :, None, :], scores, -jnp.inf)
-        ranked = jnp.where(jnp.any(similar_k, -1)[..., None, None], jax.nn.softmax(masked, axis=-1), 0)
-
     ratio_count = 0 if sparsity is None else ratio_block_count(num_k_blocks, sparsity)
     min_count = max(ratio_count, 1)
     # top_k orders ties by lower index first; the ratio rule alone only needs the first min_count.
     cap = num_k_blocks if cdf_threshold is not None or selector == "sparge" else min_count
-    sorted_prob, order = jax.lax.top_k(ranked, cap)
-    if cdf_threshold is None:
-        counts = jnp.full(prob.shape[:3], min_count, jnp.int32)
-    else:
-        cdf = jnp.cumsum(sorted_prob, axis=-1)
-        cdf_counts = jnp.sum(cdf <= cdf_threshold + CDF_EPS, axis=-1, dtype=jnp.int32)
-        counts = jnp.maximum(cdf_counts, min_count)
-    if selector == "random":
-        noise = jax.random.uniform(jax.random.key(seed), prob.shape, prob.dtype)
-        _, order = jax.lax.top_k(noise, cap)
 
-    kept_in_order = jnp.arange(cap, dtype=jnp.int32) < counts[..., None]
-    selected = jnp.put_along_axis(
-        jnp.zeros(prob.shape, bool), order, kept_in_order, axis=-1, inplace=False
-    )
-    if selector == "sparge":
-        selected = selected | ~similar_k[:, :, None, :] | ~similar_q[:, :, :, None]
-        counts = jnp.sum(selected, axis=-1, dtype=jnp.int32)
+    def select(pq: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """Rows of query blocks `[B, H, n, D]` -> their selected, indices, counts and pooled_prob."""
+        scores = pooled_scores(pq, pooled_k, w_q, w_k)
+        prob = jax.nn.softmax(scores, axis=-1)
+        sorted_prob, _ = jax.lax.top_k(prob, cap)
+        counts = _rule_counts(sorted_prob, min_count, cdf_threshold)
+        selected = first_in_rank_order(prob, sorted_prob, counts)
+        return selected, compact_indices(selected, counts, cap), counts, prob
+
+    if selector in ("random", "sparge"):  # ablations: the whole map at once (their noise and masks span rows)
+        selected, indices, counts, prob = _select_ablation(q, k, pooled_q, pooled_k, w_q, w_k, selector, seed,
+                                                           similarity_threshold, block_q, block_k, cap,
+                                                           min_count, cdf_threshold)
+    else:
+        selected, indices, counts, prob = _by_row_chunks(select, pooled_q, num_k_blocks)
     return BlockMask(
         selected=selected,
-        indices=compact_indices(selected, counts, cap),
+        indices=indices,
         counts=counts,
         pooled_prob=prob,
         block_q=block_q,
@@ -313,6 +319,66 @@ def predict_block_mask(
         k_len=k.shape[1],
         min_count=min_count,
     )
+
+
+# float32 pooled scores of one chunk of query-block rows: the mask's working set is this, not O(nQ x nK)
+# per quantity (scores, probabilities, their sort, the running counts); rows are independent.
+MASK_CHUNK_BYTES = 64 << 20
+
+
+def _by_row_chunks(select, pooled_q: jax.Array, num_k_blocks: int):
+    """`select` over chunks of the query-block rows of `pooled_q` `[B, H, nQ, D]`, outputs joined along nQ."""
+    batch, heads, num_q_blocks, dim = pooled_q.shape
+    row_bytes = batch * heads * num_k_blocks * 4
+    num_chunks, rows = _balanced(num_q_blocks, max(1, MASK_CHUNK_BYTES // row_bytes))
+    if num_chunks == 1:
+        return select(pooled_q)
+    padded = jnp.pad(pooled_q, ((0, 0), (0, 0), (0, num_chunks * rows - num_q_blocks), (0, 0)))
+    chunks = jnp.moveaxis(padded.reshape(batch, heads, num_chunks, rows, dim), 2, 0)
+    outputs = jax.lax.map(select, chunks)  # each [chunks, B, H, rows, ...]
+
+    def join(x):
+        x = jnp.moveaxis(x, 0, 2)
+        return x.reshape((batch, heads, num_chunks * rows) + x.shape[4:])[:, :, :num_q_blocks]
+
+    return tuple(join(x) for x in outputs)
+
+
+def _balanced(total: int, most: int) -> tuple[int, int]:
+    count = -(-total // most)
+    return count, -(-total // count)
+
+
+def _rule_counts(sorted_prob: jax.Array, min_count: int, cdf_threshold: float | None) -> jax.Array:
+    """Blocks each row keeps: the ratio count, or more where the CDF rule keeps more."""
+    if cdf_threshold is None:
+        return jnp.full(sorted_prob.shape[:-1], min_count, jnp.int32)
+    cdf = jnp.cumsum(sorted_prob, axis=-1)
+    cdf_counts = jnp.sum(cdf <= cdf_threshold + CDF_EPS, axis=-1, dtype=jnp.int32)
+    return jnp.maximum(cdf_counts, min_count)
+
+
+def _select_ablation(q, k, pooled_q, pooled_k, w_q, w_k, selector, seed, similarity_threshold, block_q, block_k,
+                     cap, min_count, cdf_threshold):
+    """The random and sparge selectors over the whole map (`predict_block_mask`)."""
+    scores = pooled_scores(pooled_q, pooled_k, w_q, w_k)
+    prob = jax.nn.softmax(scores, axis=-1)
+    ranked = prob
+    if selector == "sparge":
+        similar_q = block_self_similarity(q, block_q) > similarity_threshold  # [B, H, nQ]
+        similar_k = block_self_similarity(k, block_k) > similarity_threshold  # [B, H, nK]
+        masked = jnp.where(similar_k[:, :, None, :], scores, -jnp.inf)
+        ranked = jnp.where(jnp.any(similar_k, -1)[..., None, None], jax.nn.softmax(masked, axis=-1), 0)
+    sorted_prob, _ = jax.lax.top_k(ranked, cap)
+    counts = _rule_counts(sorted_prob, min_count, cdf_threshold)
+    if selector == "random":
+        noise = jax.random.uniform(jax.random.key(seed), prob.shape, prob.dtype)
+        selected = first_in_rank_order(noise, jax.lax.top_k(noise, cap)[0], counts)
+    else:
+        selected = first_in_rank_order(ranked, sorted_prob, counts)
+        selected = selected | ~similar_k[:, :, None, :] | ~similar_q[:, :, :, None]
+        counts = jnp.sum(selected, axis=-1, dtype=jnp.int32)
+    return selected, compact_indices(selected, counts, cap), counts, prob
 
 
 def append_key_blocks(mask: BlockMask, k_len: int) -> BlockMask:

@@ -59,7 +59,14 @@ def test_memory_estimate_parts_and_arguments():
     one, four = memory.estimate(cfg, 1, (126, 126)), memory.estimate(cfg, 4, (126, 126))
     assert one.parameters == four.parameters and four.activations > one.activations and four.inputs == 4 * one.inputs
     assert memory.estimate(cfg, 4, (126, 126), tracking=True).parameters > four.parameters  # the track head
-    assert memory.estimate(cfg, 4, (126, 126), dtype="bfloat16").activations < four.activations
+    # bfloat16 halves the working set on an accelerator; XLA CPU computes it in float32 and holds the bits of
+    # each bfloat16 layer stack once more while its loop runs
+    gpu = {"platform": "gpu"}
+    assert (memory.estimate(cfg, 4, (126, 126), dtype="bfloat16", **gpu).activations
+            < memory.estimate(cfg, 4, (126, 126), **gpu).activations)
+    cpu_half = memory.estimate(cfg, 4, (126, 126), dtype="bfloat16", platform="cpu").activations
+    stacks = memory._stacked_half_bytes("vggt", dataclasses.replace(cfg, dtype="bfloat16"))
+    assert stacks > 0 and cpu_half >= memory.estimate(cfg, 4, (126, 126), dtype="bfloat16", **gpu).activations + stacks
     # a bfloat16 run holds the weights of its bfloat16 layers in bfloat16: exactly the bytes of the loaded model
     loaded = jaxsparse.load_model(None, model="vggt", preset="small", dtype="bfloat16")
     held = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(nnx.state(loaded)))

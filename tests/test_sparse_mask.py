@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from jaxsparse.kernels import BlockMask, block_mask_from_selected, predict_block_mask, ratio_block_count
+from jaxsparse.kernels import mask as mask_lib
 
 from jaxsparse.attention import TokenLayout, split_tokens
 from tests.sparse_cases import case_params, load_case
@@ -205,3 +206,22 @@ def test_mask_values_the_reference_accepts_are_refused_with_the_reason(kwargs, r
         predict_block_mask(q, k, **kwargs)
     with pytest.raises(ValueError, match=reason):
         SparseConfig(**kwargs)
+
+
+@pytest.mark.parametrize("selector", ["topk_cdf", "topk", "cdf"])
+def test_mask_row_chunks_equal_the_whole_map(monkeypatch, selector):
+    """Long sequences predict the mask over chunks of query-block rows: the same selection as one pass."""
+    q = jax.random.normal(jax.random.key(1), (2, 700, 3, 16), jnp.float32)
+    k = jax.random.normal(jax.random.key(2), (2, 650, 3, 16), jnp.float32)
+    rule = {"topk_cdf": dict(sparsity=0.6, cdf_threshold=0.5), "topk": dict(sparsity=0.6),
+            "cdf": dict(cdf_threshold=0.4)}[selector]
+    predict = mask_lib.predict_block_mask.__wrapped__  # untraced: the chunk size is read at trace time
+    whole = predict(q, k, block_q=32, block_k=16, selector=selector, **rule)
+    row_bytes = 2 * 3 * whole.num_k_blocks * 4
+    monkeypatch.setattr(mask_lib, "MASK_CHUNK_BYTES", 3 * row_bytes)  # 22 rows: 8 chunks of 3, the last padded
+    chunked = predict(q, k, block_q=32, block_k=16, selector=selector, **rule)
+    for field in ("selected", "indices", "counts"):
+        np.testing.assert_array_equal(np.asarray(getattr(chunked, field)), np.asarray(getattr(whole, field)),
+                                      err_msg=field)
+    # the softmax is fused differently per chunk shape: float32 rounding, measured <= 2.6e-7 relative
+    np.testing.assert_allclose(np.asarray(chunked.pooled_prob), np.asarray(whole.pooled_prob), rtol=1e-6, atol=0)

@@ -250,7 +250,8 @@ def memory_table(args: argparse.Namespace, rhos: list[float | None]) -> list[dic
                     peak = _peak_bytes(analysis)
                     arguments = None if analysis is None else int(analysis.argument_size_in_bytes)
                     estimate = memory.estimate(cfg, frames, (args.height, args.width), rho, args.dtype,
-                                               devices=devices, sequence_parallel=variant).total
+                                               devices=devices, sequence_parallel=variant,
+                                               cdf_threshold=args.cdf_threshold).total
                     records.append({
                         "model": name, "preset": preset, "dtype": str(compute_dtype(cfg.dtype)), "frames": frames,
                         "height": args.height, "width": args.width, "sparsity": rho, "devices": devices,

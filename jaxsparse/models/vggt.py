@@ -156,11 +156,12 @@ class Aggregator(nnx.Module):
         per_frame = jnp.broadcast_to(per_frame, (batch,) + per_frame.shape[1:])
         return per_frame.reshape((batch * frames,) + tokens.shape[2:]).astype(self.dtype)
 
-    def tokens_in(self, images: Array) -> Array:
-        """images `[B, S, H, W, 3]` in [0, 1] -> tokens `[B*S, P, C]` entering frame block 0."""
+    def tokens_in(self, images: Array, parallel: Any = None) -> Array:
+        """images `[B, S, H, W, 3]` in [0, 1] -> tokens `[B*S, P, C]` entering frame block 0 (`parallel`: a
+        `jaxsparse.sharding.SequenceParallel`, the encoder's attention then stays on each device's frames)."""
         b, s, h, w, _ = images.shape
         x = normalize_images(images.reshape(b * s, h, w, 3), self.dtype)
-        patches = self.patch_embed(x)
+        patches = self.patch_embed(x) if parallel is None else self.patch_embed(x, parallel.frame_attention(s))
         return jnp.concatenate([self.special_tokens(b, s), patches], axis=1)
 
     def __call__(self, images: Array, options: ForwardOptions, projections: dict[str, Array] | None = None
@@ -172,7 +173,7 @@ class Aggregator(nnx.Module):
         sparse, keep_all_layers = options.sparse, options.keep_all_layers
         b, s, h, w, _ = images.shape
         gh, gw = h // cfg.patch_size, w // cfg.patch_size
-        x = self.tokens_in(images)
+        x = self.tokens_in(images, options.parallel)
         rope = Rope2D.create(patch_positions(gh, gw, cfg.num_special), cfg.embed_dim // cfg.num_heads,
                              cfg.rope_freq, self.dtype)
         layout = attn_lib.TokenLayout(frames=s, special=cfg.num_special, patch=gh * gw, grid_h=gh, grid_w=gw)
