@@ -221,6 +221,12 @@ def dense_attend(q: Array, k: Array, v: Array) -> tuple[Array, Stats]:
     return attn_lib.frame_attention(q, k, v), attn_lib.empty_stats()
 
 
+def frame_attend(parallel: Any, frames: int) -> AttendFn:
+    """The attention of blocks whose rows are the `frames` frames: `dense_attend`, or with `parallel` (a
+    `jaxsparse.sharding.SequenceParallel`) the same within each device's own frames."""
+    return dense_attend if parallel is None else parallel.frame_attention(frames)
+
+
 class Block(nnx.Module):
     """Pre-norm ViT block; the attention call is injected so one block type serves frame,
     global (dense or sparse) and plain attention."""
@@ -371,7 +377,7 @@ def run_alternating(
     """
     rounds = jax.tree.leaves(nnx.state(frame_blocks))[0].shape[0]
     heads = global_blocks.attn.num_heads
-    frame_attend = dense_attend if parallel is None else parallel.frame_attention(layout.frames)
+    frames_attend = frame_attend(parallel, layout.frames)
     check_layer_projections(projections, rounds, heads, x.shape[-1] // heads, sparse)
     slot = np.array([kept.index(i) if i in kept else 0 for i in range(rounds)], np.int32)
     is_kept = np.array([i in kept for i in range(rounds)])
@@ -412,7 +418,7 @@ def run_alternating(
             frame_block, global_block = blocks
             tokens, kept_buf, cap_buf = carry
             layer_slot, keep, skipped, is_captured, cap_slot, projection = xs
-            frame_out, _ = frame_block(tokens, rope, frame_attend)
+            frame_out, _ = frame_block(tokens, rope, frames_attend)
             observe = observe_layer(is_captured, projection) if observe_layer is not None else None
             uses_projection = layer_sparse is not None and layer_sparse.projections
             global_attend = attn_lib.frames_global_attention(layout, layer_sparse, observe,

@@ -103,10 +103,12 @@ def _mask_bytes(cfg: Any, tokens: int, query_tokens: int, kept_share: float | No
     row) for the local query blocks against all key blocks, plus the float32 working set of one row chunk."""
     if kept_share is None:  # dense
         return 0
+    from jaxsparse.attention import SparseConfig
     from jaxsparse.kernels.mask import MASK_CHUNK_BYTES
 
+    blocks = SparseConfig()  # the default block sizes
     heads = getattr(cfg, "num_heads", 16)
-    rows, key_blocks = -(-query_tokens // 128), -(-tokens // 64)
+    rows, key_blocks = -(-query_tokens // blocks.block_q), -(-tokens // blocks.block_k)
     pairs = heads * rows * key_blocks
     return int(pairs * (1 + 4 * kept_share)) + 4 * min(MASK_CHUNK_BYTES, 4 * pairs)  # scores, probs, sort, counts
 
@@ -142,14 +144,14 @@ def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: 
 
 def _generic_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int, attention: int = 0, *,
                          platform: str = "cpu", kept_share: float | None = None,
-                      sequence_frames: int | None = None) -> int:
+                         sequence_frames: int | None = None) -> int:
     """Transformer over all tokens: a block's working set plus full-resolution fields."""
     p = cfg.patch_size
     tokens = frames * (1 + (height // p) * (width // p))
     work = _work_itemsize(itemsize, platform)
     mask = _mask_bytes(cfg, (sequence_frames or frames) * (height // p) * (width // p),
                        frames * (height // p) * (width // p), kept_share)
-    return (12 * tokens * _width(cfg) * work + attention + mask + frames * height * width * _FIELD_CHANNELS * 4)
+    return 12 * tokens * _width(cfg) * work + attention + mask + frames * height * width * _FIELD_CHANNELS * 4
 
 
 @functools.lru_cache(maxsize=16)

@@ -190,6 +190,22 @@ def check_frame_parallel(mesh) -> dict:
             for name, fn, x in (("encoder", encoder, images), ("depth_head", depth_head, features))}
 
 
+def check_frame_attention(mesh) -> dict:
+    """Frame attention on sharded frames, sized so that the memory-bounded kernel (a loop over
+    (frame, head) pairs) runs: collectives and difference to one device, for the frame-local version
+    (`SequenceParallel.frame_attention`) and for the same kernel left to XLA's partitioner."""
+    shape = (FRAMES, 320, 2, 16)  # 13 MB of logits: over the CPU budget of the one-shot XLA attention
+    q, k, v = (jax.device_put(_random(shape, seed), sharding.frames_sharding(mesh, 0)) for seed in (1, 2, 3))
+    single = attention.frame_attention(q, k, v)
+    local = jax.jit(sharding.SequenceParallel(mesh).frame_attention(FRAMES))
+    partitioned = jax.jit(attention.frame_attention)
+    return {
+        "local_collectives": _collectives(local.lower(q, k, v).compile().as_text()),
+        "local_difference": float(jnp.max(jnp.abs(local(q, k, v)[0] - single))),
+        "partitioned_collectives": _collectives(partitioned.lower(q, k, v).compile().as_text()),
+    }
+
+
 def check_refusals(mesh) -> dict:
     """Messages of the inputs a sharded run refuses (empty string: not refused)."""
     cfg = _model_configs()["vggt"] or models.spec("vggt").preset("small")
@@ -266,7 +282,8 @@ def main(path: str) -> None:
     results = {"device_count": jax.device_count(), "jax": jax.__version__}
     mesh = sharding.frames_mesh(DEVICES) if jax.device_count() >= DEVICES else None
     for name, check in (("masks", check_masks), ("attention", check_attention), ("refusals", check_refusals),
-                        ("frame_parallel", check_frame_parallel), ("models", check_models), ("bench", check_bench)):
+                        ("frame_parallel", check_frame_parallel), ("frame_attention", check_frame_attention),
+                        ("models", check_models), ("bench", check_bench)):
         try:
             results[name] = check(mesh)
         except Exception:  # reported by the test that reads this check

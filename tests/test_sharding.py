@@ -97,6 +97,15 @@ def test_shard_hlo_collectives(checks):
         assert found == {}, (part, found)
 
 
+def test_shard_frame_attention_stays_on_each_device(checks):
+    """Left to XLA's partitioner, the memory-bounded kernel's loop over (frame, head) pairs all-gathers every
+    frame's q/k/v; the frame-local attention the encoder and frame blocks use has no collective at all."""
+    section = _section(checks, "frame_attention")
+    assert "all-gather" in section["partitioned_collectives"], section
+    assert section["local_collectives"] == {}, section
+    assert section["local_difference"] <= 1e-6, section
+
+
 def test_shard_memory_estimate_matches_xla(checks):
     section = _section(checks, "models")
     if section.get("vggt", "") is None:

@@ -31,6 +31,7 @@ from jaxsparse.layers import (
     chunked_map,
     compute_dtype,
     create_stack,
+    frame_attend,
     linear,
     normalize_images,
     patch_positions,
@@ -274,9 +275,8 @@ class Pi3(nnx.Module):
         cfg = self.cfg
         b, n, h, w, _ = images.shape
         grid_hw = (h // cfg.patch_size, w // cfg.patch_size)
-        parallel = None if options is None else options.parallel
-        attend = {} if parallel is None else {"attend": parallel.frame_attention(n)}  # frames stay on their device
-        patches = self.encoder(normalize_images(images.reshape(b * n, h, w, 3), self.dtype), **attend)
+        attend = frame_attend(None if options is None else options.parallel, n)
+        patches = self.encoder(normalize_images(images.reshape(b * n, h, w, 3), self.dtype), attend)
         r = cfg.num_register_tokens
         regs = jnp.broadcast_to(self.register_token[...][0].astype(self.dtype), (b * n, r, cfg.embed_dim))
         tokens = jnp.concatenate([regs, patches], axis=1)

@@ -32,6 +32,7 @@ from jaxsparse.layers import (
     chunked_map,
     compute_dtype,
     create_stack,
+    frame_attend,
     linear,
     normalize_images,
     patch_positions,
@@ -161,7 +162,7 @@ class Aggregator(nnx.Module):
         `jaxsparse.sharding.SequenceParallel`, the encoder's attention then stays on each device's frames)."""
         b, s, h, w, _ = images.shape
         x = normalize_images(images.reshape(b * s, h, w, 3), self.dtype)
-        patches = self.patch_embed(x) if parallel is None else self.patch_embed(x, parallel.frame_attention(s))
+        patches = self.patch_embed(x, frame_attend(parallel, s))
         return jnp.concatenate([self.special_tokens(b, s), patches], axis=1)
 
     def __call__(self, images: Array, options: ForwardOptions, projections: dict[str, Array] | None = None
