@@ -19,7 +19,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxsparse.kernels.common import matmul_precision
+from jaxsparse.kernels.common import balanced_chunks, matmul_precision
 
 CDF_EPS = 1e-5
 POOLINGS = ("avg", "max")
@@ -330,7 +330,7 @@ def _by_row_chunks(select, pooled_q: jax.Array, num_k_blocks: int):
     """`select` over chunks of the query-block rows of `pooled_q` `[B, H, nQ, D]`, outputs joined along nQ."""
     batch, heads, num_q_blocks, dim = pooled_q.shape
     row_bytes = batch * heads * num_k_blocks * 4
-    num_chunks, rows = _balanced(num_q_blocks, max(1, MASK_CHUNK_BYTES // row_bytes))
+    num_chunks, rows = balanced_chunks(num_q_blocks, MASK_CHUNK_BYTES // row_bytes)
     if num_chunks == 1:
         return select(pooled_q)
     padded = jnp.pad(pooled_q, ((0, 0), (0, 0), (0, num_chunks * rows - num_q_blocks), (0, 0)))
@@ -342,11 +342,6 @@ def _by_row_chunks(select, pooled_q: jax.Array, num_k_blocks: int):
         return x.reshape((batch, heads, num_chunks * rows) + x.shape[4:])[:, :, :num_q_blocks]
 
     return tuple(join(x) for x in outputs)
-
-
-def _balanced(total: int, most: int) -> tuple[int, int]:
-    count = -(-total // most)
-    return count, -(-total // count)
 
 
 def _rule_counts(sorted_prob: jax.Array, min_count: int, cdf_threshold: float | None) -> jax.Array:
