@@ -8,8 +8,8 @@
   tiles, `common.online_softmax_step`) whose memory is O(T x tile).
 
 On CPU the budget is small on purpose: XLA writes and re-reads the whole `[B, H, Tq, Tk]` logits
-tensor (8 GiB at 8192 tokens), while the tiled kernel keeps a step's logits (about 1 MiB) in the
-per-core L2. Frame attention (many sequences of 261-1374 tokens) takes the tiled kernel with several
+tensor (8 GiB at 8192 tokens), while the tiled kernel holds a step's logits (about 4 MiB) near the
+caches. Frame attention (many sequences of 261-1374 tokens) takes the tiled kernel with several
 (frame, head) pairs per step; on the 2-core dev CPU it used half the CPU time of XLA's at 32 x 261
 tokens (float32).
 """
@@ -36,10 +36,12 @@ IMPLEMENTATIONS = ("xla", "cudnn", "chunked")
 MIN_K_TILE = 128  # smallest key tile worth a dot
 
 
-# Float32 logits one step of `chunked_attention` holds: half the per-core L2 of current x86 server
-# CPUs, so a step's logits and probabilities stay in cache between the two dots.
-TILE_LOGITS_BYTES = 1 << 20
-MAX_Q_TILE = 512  # query rows per tile
+# Float32 logits one step of `chunked_attention` holds, and the query rows of a tile. Measured on the
+# 2-core dev CPU at 8352 tokens x 16 heads (round robin, 3 rounds): 1024 x 1024 tiles (4 MiB) ran
+# 1.40x faster than 512 x 512 (1 MiB, sized for the per-core L2): XLA CPU's dots with a contraction
+# of 64 and its row reductions both gain from longer loops more than they lose to L2 misses.
+TILE_LOGITS_BYTES = 4 << 20
+MAX_Q_TILE = 1024
 TILE_ALIGN = 16  # tile lengths are multiples of this (one AVX-512 float32 vector) unless one tile covers all
 
 

@@ -29,12 +29,13 @@ from jaxsparse.kernels.common import (
 )
 from jaxsparse.kernels.mask import BlockMask
 
-# Keys per online-softmax step when `blocks_per_step` is not given: large enough for efficient
-# matmuls, small enough that a ratio-rule mask at 100k tokens still takes few steps.
-DEFAULT_KEYS_PER_STEP = 512
-# Float32 logits one step holds (the query blocks of a chunk times the keys of a step), as in the
-# dense kernel: a step's logits and probabilities stay in the per-core L2.
-DEFAULT_STEP_LOGITS_BYTES = 1 << 20
+# Keys per online-softmax step when `blocks_per_step` is not given, and the float32 logits one step
+# holds (the query blocks of a chunk times the keys of a step). As in the dense kernel, bigger steps
+# measured faster on the dev CPU: 2048 keys and 4 MiB ran 1.36x faster than 512 keys and 1 MiB at
+# 8352 tokens x 16 heads, sparsity 0.75. A row whose count is not a multiple of the step pads its
+# last step (masked), so a CDF-rule mask wastes at most one step's slots per chunk.
+DEFAULT_KEYS_PER_STEP = 2048
+DEFAULT_STEP_LOGITS_BYTES = 4 << 20
 
 
 @functools.partial(jax.jit, static_argnames=("scale", "blocks_per_step", "chunk_bytes"))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from jaxsparse.kernels import chunked_attention, gather_attention, masked_attention, predict_block_mask
 from jaxsparse.kernels.common import cpu_has_native_bf16, dot_dtype, online_softmax_step, scaled_queries
-from jaxsparse.kernels.dense import aligned_tiles, chunked_tiles
+from jaxsparse.kernels.dense import MAX_Q_TILE, TILE_LOGITS_BYTES, aligned_tiles, chunked_tiles
 
 BF16_EPS = 2.0**-8  # bf16 keeps 8 significant bits
 
@@ -33,10 +33,12 @@ def test_aligned_and_chunked_tiles():
     # A frame (261 tokens) is one tile, so several (frame, head) pairs share a step.
     num_q_tiles, q_tile, k_tile, num_groups, group = chunked_tiles(261, 261, 32 * 16, jnp.float32)
     assert (num_q_tiles, q_tile, k_tile) == (1, 261, 261) and group > 1 and num_groups * group >= 512
-    # A long sequence: tiles of at most 512 query rows, a step of about 1 MiB of float32 logits.
+    # A long sequence: tiles of at most MAX_Q_TILE query rows, a step of about TILE_LOGITS_BYTES of
+    # float32 logits, one (batch, head) pair per step.
     num_q_tiles, q_tile, k_tile, _, group = chunked_tiles(8352, 8352, 16, jnp.float32)
-    assert num_q_tiles * q_tile >= 8352 and q_tile <= 512 and group == 1
-    assert q_tile * k_tile * 4 <= 1.1 * (1 << 20)
+    assert num_q_tiles * q_tile >= 8352 and q_tile <= MAX_Q_TILE and group == 1
+    assert (num_q_tiles, q_tile, k_tile) == (9, 928, 1056)
+    assert q_tile * k_tile * 4 <= 1.1 * TILE_LOGITS_BYTES
 
 
 def test_dot_dtype():
