@@ -38,8 +38,9 @@ MIN_K_TILE = 128  # smallest key tile worth a dot
 
 # Float32 logits one step of `chunked_attention` holds, and the query rows of a tile. Measured on the
 # 2-core dev CPU at 8352 tokens x 16 heads (round robin, 3 rounds): 1024 x 1024 tiles (4 MiB) ran
-# 1.40x faster than 512 x 512 (1 MiB, sized for the per-core L2): XLA CPU's dots with a contraction
-# of 64 and its row reductions both gain from longer loops more than they lose to L2 misses.
+# 1.40x faster than 512 x 512 (1 MiB, sized for the per-core L2). XLA CPU's dots with a contraction of
+# 64 run faster on the longer tiles, and the softmax's row reductions are compute-bound (the same cost
+# per element from 128 x 128 to 512 x 2048 tiles), so fitting the L2 buys nothing.
 TILE_LOGITS_BYTES = 4 << 20
 MAX_Q_TILE = 1024
 TILE_ALIGN = 16  # tile lengths are multiples of this (one AVX-512 float32 vector) unless one tile covers all
