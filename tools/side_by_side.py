@@ -194,7 +194,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 entry.setdefault("samples", []).append(seconds)
                 print(f"[side_by_side] {entry['implementation']} {dtype} rho={entry['sparsity']}: {seconds:.2f} s",
                       file=sys.stderr, flush=True)
-        result["agreement"][dtype] = agreement(jax.device_get(outputs["jaxsparse"]), outputs["upstream_pytorch"])
+        if "jaxsparse" in outputs:
+            result["agreement"][dtype] = agreement(jax.device_get(outputs["jaxsparse"]), outputs["upstream_pytorch"])
+        else:  # the check compares dense with dense
+            result["agreement"][dtype] = {"skipped": "no dense run of ours (--sparsity without 0)"}
         upstream_seconds = statistics.median(runs[0]["samples"])
         for entry in runs:
             entry.pop("call")
