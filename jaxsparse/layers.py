@@ -377,7 +377,7 @@ def run_alternating(
     """
     rounds = jax.tree.leaves(nnx.state(frame_blocks))[0].shape[0]
     heads = global_blocks.attn.num_heads
-    frames_attend = frame_attend(parallel, layout.frames)
+    attend_within_frames = frame_attend(parallel, layout.frames)
     check_layer_projections(projections, rounds, heads, x.shape[-1] // heads, sparse)
     slot = np.array([kept.index(i) if i in kept else 0 for i in range(rounds)], np.int32)
     is_kept = np.array([i in kept for i in range(rounds)])
@@ -418,7 +418,7 @@ def run_alternating(
             frame_block, global_block = blocks
             tokens, kept_buf, cap_buf = carry
             layer_slot, keep, skipped, is_captured, cap_slot, projection = xs
-            frame_out, _ = frame_block(tokens, rope, frames_attend)
+            frame_out, _ = frame_block(tokens, rope, attend_within_frames)
             observe = observe_layer(is_captured, projection) if observe_layer is not None else None
             uses_projection = layer_sparse is not None and layer_sparse.projections
             global_attend = attn_lib.frames_global_attention(layout, layer_sparse, observe,
