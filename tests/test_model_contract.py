@@ -203,3 +203,27 @@ def test_contract_bfloat16_weights_are_cast_once_at_load(frames):
     a = api.run_model(model, frames[None])["tokens"]
     b = api.run_model(upcast, frames[None])["tokens"]
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_contract_abstract_model_is_traced_once_per_config(monkeypatch):
+    """`abstract_model` traces a constructor once per (class, config) and hands out a new module each
+    call: filling one leaves the next untouched; an unhashable config is traced every time."""
+    traces = []
+    eval_shape = models.nnx.eval_shape
+    monkeypatch.setattr(models.nnx, "eval_shape", lambda fn: traces.append(1) or eval_shape(fn))
+    cfg = dataclasses.replace(toy_model.ToyConfig(), dim=toy_model.ToyConfig().dim + 8)  # not cached yet
+    first = models.abstract_model("toy", cfg)
+    first.log_depth.set_value(jax.numpy.zeros(first.log_depth.shape))
+    second = models.abstract_model("toy", cfg)
+    assert len(traces) == 1 and second is not first
+    assert isinstance(models.nnx.to_pure_dict(models.nnx.state(first))["log_depth"], jax.Array)  # filled
+    assert all(isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves(models.nnx.state(second)))
+    assert models.flat_shapes(second) == models.flat_shapes(models.init_random("toy", cfg, 0))
+
+    class Unhashable(toy_model.ToyConfig):
+        __hash__ = None
+
+    unhashable = Unhashable(**dataclasses.asdict(cfg))
+    models.abstract_model("toy", unhashable)
+    models.abstract_model("toy", unhashable)
+    assert len(traces) == 3

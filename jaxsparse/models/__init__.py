@@ -5,6 +5,7 @@ Built-in models register themselves when this package is imported (bottom of thi
 
 from __future__ import annotations
 
+import collections
 import re
 from typing import Any
 
@@ -53,10 +54,33 @@ def config_from_dict(name: str, data: dict[str, Any]) -> Any:
     return spec(name).config_class.from_dict(data)
 
 
+# (model class, config) -> (graph definition, abstract state), most recently used last. Tracing a
+# constructor costs seconds (each RNG draw under the trace builds an error message that walks the
+# whole trace, quadratic in the number of layers), and one `reconstruct` needs the abstract model
+# three times (memory check, loading, the parameter layout).
+_ABSTRACT: collections.OrderedDict[tuple[type, Any], tuple[Any, nnx.State]] = collections.OrderedDict()
+_ABSTRACT_CACHE_SIZE = 8
+
+
 def abstract_model(name: str, cfg: Any) -> nnx.Module:
-    """The model with `jax.ShapeDtypeStruct` leaves: no parameter memory is allocated."""
+    """The model with `jax.ShapeDtypeStruct` leaves: no parameter memory is allocated.
+
+    A new module each call (callers may fill it); the traced construction is cached per (model
+    class, config) when the config is hashable, as the frozen config dataclasses are."""
     model_type = spec(name).model_class
-    return nnx.eval_shape(lambda: model_type(cfg, rngs=nnx.Rngs(0)))
+    try:
+        key = (model_type, cfg)
+        hit = _ABSTRACT.get(key)
+    except TypeError:  # an unhashable config: no caching
+        return nnx.eval_shape(lambda: model_type(cfg, rngs=nnx.Rngs(0)))
+    if hit is None:
+        hit = nnx.split(nnx.eval_shape(lambda: model_type(cfg, rngs=nnx.Rngs(0))))
+        _ABSTRACT[key] = hit
+        while len(_ABSTRACT) > _ABSTRACT_CACHE_SIZE:
+            _ABSTRACT.popitem(last=False)
+    _ABSTRACT.move_to_end(key)
+    graphdef, state = hit
+    return nnx.merge(graphdef, jax.tree.map(lambda leaf: leaf, state))
 
 
 def init_random(name: str, cfg: Any, seed: int = 0) -> nnx.Module:
