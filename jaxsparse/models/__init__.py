@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import collections
 import re
+import threading
 from typing import Any
 
 import jax
@@ -60,6 +61,7 @@ def config_from_dict(name: str, data: dict[str, Any]) -> Any:
 # three times (memory check, loading, the parameter layout).
 _ABSTRACT: collections.OrderedDict[tuple[type, Any], tuple[Any, nnx.State]] = collections.OrderedDict()
 _ABSTRACT_CACHE_SIZE = 8
+_ABSTRACT_LOCK = threading.Lock()
 
 
 def abstract_model(name: str, cfg: Any) -> nnx.Module:
@@ -68,17 +70,20 @@ def abstract_model(name: str, cfg: Any) -> nnx.Module:
     A new module each call (callers may fill it); the traced construction is cached per (model
     class, config) when the config is hashable, as the frozen config dataclasses are."""
     model_type = spec(name).model_class
+    key = (model_type, cfg)
     try:
-        key = (model_type, cfg)
-        hit = _ABSTRACT.get(key)
+        with _ABSTRACT_LOCK:
+            hit = _ABSTRACT.get(key)
+            if hit is not None:
+                _ABSTRACT.move_to_end(key)
     except TypeError:  # an unhashable config: no caching
         return nnx.eval_shape(lambda: model_type(cfg, rngs=nnx.Rngs(0)))
-    if hit is None:
+    if hit is None:  # traced outside the lock: two threads may both trace, both results are equal
         hit = nnx.split(nnx.eval_shape(lambda: model_type(cfg, rngs=nnx.Rngs(0))))
-        _ABSTRACT[key] = hit
-        while len(_ABSTRACT) > _ABSTRACT_CACHE_SIZE:
-            _ABSTRACT.popitem(last=False)
-    _ABSTRACT.move_to_end(key)
+        with _ABSTRACT_LOCK:
+            _ABSTRACT[key] = hit
+            while len(_ABSTRACT) > _ABSTRACT_CACHE_SIZE:
+                _ABSTRACT.popitem(last=False)
     graphdef, state = hit
     return nnx.merge(graphdef, jax.tree.map(lambda leaf: leaf, state))
 
