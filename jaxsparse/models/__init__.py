@@ -5,9 +5,8 @@ Built-in models register themselves when this package is imported (bottom of thi
 
 from __future__ import annotations
 
-import collections
+import functools
 import re
-import threading
 from typing import Any
 
 import jax
@@ -55,13 +54,16 @@ def config_from_dict(name: str, data: dict[str, Any]) -> Any:
     return spec(name).config_class.from_dict(data)
 
 
-# (model class, config) -> (graph definition, abstract state), most recently used last. Tracing a
-# constructor costs seconds (each RNG draw under the trace builds an error message that walks the
-# whole trace, quadratic in the number of layers), and one `reconstruct` needs the abstract model
-# three times (memory check, loading, the parameter layout).
-_ABSTRACT: collections.OrderedDict[tuple[type, Any], tuple[Any, nnx.State]] = collections.OrderedDict()
-_ABSTRACT_CACHE_SIZE = 8
-_ABSTRACT_LOCK = threading.Lock()
+def _abstract(model_type: type, cfg: Any) -> nnx.Module:
+    return nnx.eval_shape(lambda: model_type(cfg, rngs=nnx.Rngs(0)))
+
+
+@functools.lru_cache(maxsize=8)
+def _abstract_split(model_type: type, cfg: Any) -> tuple[Any, nnx.State]:
+    # Cached: tracing a constructor costs seconds (each RNG draw under the trace builds an error
+    # message that walks the whole trace, quadratic in the number of layers), and one `reconstruct`
+    # needs the abstract model three times (memory check, loading, the parameter layout).
+    return nnx.split(_abstract(model_type, cfg))
 
 
 def abstract_model(name: str, cfg: Any) -> nnx.Module:
@@ -70,21 +72,12 @@ def abstract_model(name: str, cfg: Any) -> nnx.Module:
     A new module each call (callers may fill it); the traced construction is cached per (model
     class, config) when the config is hashable, as the frozen config dataclasses are."""
     model_type = spec(name).model_class
-    key = (model_type, cfg)
     try:
-        with _ABSTRACT_LOCK:
-            hit = _ABSTRACT.get(key)
-            if hit is not None:
-                _ABSTRACT.move_to_end(key)
-    except TypeError:  # an unhashable config: no caching
-        return nnx.eval_shape(lambda: model_type(cfg, rngs=nnx.Rngs(0)))
-    if hit is None:  # traced outside the lock: two threads may both trace, both results are equal
-        hit = nnx.split(nnx.eval_shape(lambda: model_type(cfg, rngs=nnx.Rngs(0))))
-        with _ABSTRACT_LOCK:
-            _ABSTRACT[key] = hit
-            while len(_ABSTRACT) > _ABSTRACT_CACHE_SIZE:
-                _ABSTRACT.popitem(last=False)
-    graphdef, state = hit
+        hash(cfg)
+    except TypeError:
+        return _abstract(model_type, cfg)
+    graphdef, state = _abstract_split(model_type, cfg)
+    # The state's leaves are Variables: copy them, or the modules handed out would share parameters.
     return nnx.merge(graphdef, jax.tree.map(lambda leaf: leaf, state))
 
 
