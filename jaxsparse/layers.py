@@ -19,7 +19,7 @@ import numpy as np
 from flax import nnx
 
 from jaxsparse import attention as attn_lib
-from jaxsparse.kernels.common import from_bits, to_bits
+from jaxsparse.kernels.common import balanced_chunks, from_bits, to_bits
 
 Array = jax.Array
 PARAM_DTYPE = jnp.float32
@@ -618,22 +618,42 @@ def normalize_images(images: Array, dtype: Any) -> Array:
     return ((images.astype(acc) - mean) / std).astype(dtype)
 
 
+def chunk_rows(rows: int, chunk: int) -> int:
+    """Rows per chunk of `chunked_map` over `rows` rows, at most `chunk`: the largest divisor of `rows` up
+    to `chunk` if it is over half of it (equal chunks), else the `balanced_chunks` size (the last chunk
+    then overlaps the one before)."""
+    if rows <= chunk:
+        return rows
+    divisor = max(d for d in range(1, chunk + 1) if rows % d == 0)
+    return divisor if 2 * divisor > chunk else balanced_chunks(rows, chunk)[1]
+
+
 def chunked_map(fn: Callable[[Any], Any], xs: Any, chunk: int, mesh: Any = None) -> Any:
-    """Apply the batched `fn` to the pytree `xs` in chunks of `chunk` rows along axis 0 (bounds
+    """Apply the batched `fn` to the pytree `xs` in chunks of at most `chunk` rows along axis 0 (bounds
     the working set, like upstream's frame chunking); exact because `fn` treats rows independently.
+    `fn` is traced and compiled once whatever the row count (a remainder chunk would be a second copy of
+    it): chunks of `chunk_rows` rows, where they do not divide the count the last one starting early,
+    overlapping the one before (those few rows are computed twice, with the same values).
     mesh: rows split over a `jaxsparse.sharding` mesh: each device maps its own rows (no communication)."""
     if mesh is not None:
         from jaxsparse import sharding
 
         return sharding.frame_parallel(lambda local: chunked_map(fn, local, chunk), mesh, xs)
     n = jax.tree.leaves(xs)[0].shape[0]
-    if n <= chunk:
+    size = chunk_rows(n, chunk)
+    if size == n:
         return fn(xs)
-    full = (n // chunk) * chunk
-    body = jax.tree.map(lambda a: a[:full].reshape((n // chunk, chunk) + a.shape[1:]), xs)
-    out = jax.lax.map(fn, body)
-    out = jax.tree.map(lambda a: a.reshape((full,) + a.shape[2:]), out)
-    if full == n:
-        return out
-    rest = fn(jax.tree.map(lambda a: a[full:], xs))
-    return jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), out, rest)
+    if n % size == 0:
+        body = jax.tree.map(lambda a: a.reshape((n // size, size) + a.shape[1:]), xs)
+        return jax.tree.map(lambda a: a.reshape((n,) + a.shape[2:]), jax.lax.map(fn, body))
+
+    def rows(start):
+        return jax.tree.map(lambda a: jax.lax.dynamic_slice_in_dim(a, start, size), xs)
+
+    def step(i, out):
+        start = jnp.minimum(i * size, n - size)
+        return jax.tree.map(lambda o, r: jax.lax.dynamic_update_slice_in_dim(o, r, start, 0), out, fn(rows(start)))
+
+    shapes = jax.eval_shape(fn, rows(0))
+    out = jax.tree.map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), shapes)
+    return jax.lax.fori_loop(0, -(-n // size), step, out)

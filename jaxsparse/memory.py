@@ -34,6 +34,7 @@ import numpy as np
 from flax import nnx
 
 from jaxsparse import models
+from jaxsparse.layers import chunk_rows
 
 SAFETY = 0.9  # fraction of the available memory a run may use
 LIMIT_VARIABLE = "JAXSPARSE_MEMORY_LIMIT"
@@ -129,7 +130,7 @@ def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: 
     # (`attention`) and a sparse layer's block mask
     mask = _mask_bytes(cfg, (sequence_frames or frames) * grid, frames * grid, kept_share)
     global_attention = 3 * tokens * cfg.embed_dim * work + attention + mask
-    chunk = min(frames, cfg.frames_chunk_size)
+    chunk = chunk_rows(frames, cfg.frames_chunk_size)  # the heads' frames per chunk
     heads = 0
     for head in (cfg.depth_head, cfg.point_head):
         if head is None:
