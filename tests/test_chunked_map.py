@@ -10,19 +10,6 @@ import pytest
 from jaxsparse.layers import chunk_rows, chunked_map
 
 
-def _count(jaxpr, primitive: str) -> int:
-    """Equations of `primitive` in a jaxpr and every jaxpr nested in its equations' parameters."""
-    total = 0
-    for eqn in jaxpr.eqns:
-        total += eqn.primitive.name == primitive
-        for value in eqn.params.values():
-            for sub in value if isinstance(value, (tuple, list)) else (value,):
-                inner = getattr(sub, "jaxpr", sub)
-                if hasattr(inner, "eqns"):
-                    total += _count(inner, primitive)
-    return total
-
-
 def _rows(pair):
     a, b = pair
     return {"mixed": jnp.sin(a) + b[:, :1], "reduced": jnp.cos(b).sum(axis=1)}
@@ -33,7 +20,9 @@ def test_chunked_map_has_one_copy_of_fn_and_matches_one_call(rows):
     xs = (np.arange(rows * 3, dtype=np.float32).reshape(rows, 3) / 7,
           -np.arange(rows * 2, dtype=np.float32).reshape(rows, 2) / 5)
     program = jax.jit(lambda pair: chunked_map(_rows, pair, 4))
-    assert _count(jax.make_jaxpr(program)(xs).jaxpr, "sin") == 1  # 9, 13 rows: no second copy for a remainder
+    # one `sin` in the whole program (the printed jaxpr holds its nested loop bodies): 9 and 13 rows have
+    # no second copy of `_rows` for a remainder chunk
+    assert str(jax.make_jaxpr(program)(xs)).count("= sin ") == 1
     out = program(xs)
     expected = {"mixed": np.sin(xs[0]) + xs[1][:, :1], "reduced": np.cos(xs[1]).sum(axis=1)}
     for name, value in expected.items():
