@@ -336,8 +336,9 @@ def reconstruct(
     model: a registered model name ("vggt", "pi3", ...) or a model object from `load_model` (then no
         reload, no recompile).
     checkpoint: a folder from `jaxsparse convert` (or a model object).
-    backend: sparse kernel, "auto" (pallas on GPU, tpu_pallas on TPU, gather on CPU) | "gather" | "masked" |
-        "pallas" | "tpu_pallas".
+    backend: sparse kernel, "auto" (on GPU mosaic_gpu on Hopper, else pallas, each only once its probe passed,
+        else gather; tpu_pallas on TPU; gather on CPU) | "gather" | "masked" | "pallas" | "mosaic_gpu" |
+        "tpu_pallas".
     preprocess: None = the model's upstream default ("crop" for VGGT, π³'s "resize"); VGGT also
         "pad"; "none" for arrays already at multiples of the patch size.
     sparse_layers: indices of the global layers made sparse (None = all, as the paper).

@@ -10,7 +10,11 @@ reports for the compiled forward of `jaxsparse.api` (arguments + outputs + tempo
   read (kept in the compute dtype) plus the largest of one block's working set, a global attention's
   (with the block mask of a sparse layer, O(blocks^2) but 5 bytes a block pair) and the DPT heads' (one
   chunk of frames at full resolution). Attention logits are bounded in every backend (dense kernels
-  chunk them; the sparse backends hold one query block's keys at a time).
+  chunk them; the sparse backends hold one query block's keys at a time). The attention terms follow the
+  path the kernels take on the platform (`kernels.resolve_backend`, `kernels.choose_dense_implementation`;
+  on this process's GPU after their probes, so a kernel that fell back is sized as its fallback): the
+  Triton and TPU kernels' index copies, and on an accelerator the logits XLA holds whole when cuDNN does
+  not apply or failed (cuDNN's flash attention holds none).
 
 `devices` gives the per-device peak of a run over a mesh (`jaxsparse.sharding`): parameters are
 replicated, the frame-wise parts split over the devices, and the sequence-parallel global attention adds
@@ -99,12 +103,33 @@ def _work_itemsize(itemsize: int, platform: str) -> int:
     return 4 if platform == "cpu" and itemsize == 2 else itemsize
 
 
-def _mask_bytes(cfg: Any, tokens: int, query_tokens: int, sparse: Any, platform: str = "cpu") -> int:
+# Copies of the mask's int32 indices a sparse backend makes (its padded table): the Triton kernel pads each row to
+# whole steps, the TPU kernel flattens them into its scalar-prefetch table; gather and the Mosaic GPU kernel read them.
+INDEX_COPIES = {"pallas": 1, "tpu_pallas": 1}
+
+
+def _half_or_full(itemsize: int) -> str:
+    return {2: "bfloat16", 4: "float32"}.get(itemsize, "float64")
+
+
+def _head_dim(cfg: Any) -> int:
+    return _width(cfg) // getattr(cfg, "num_heads", 16)
+
+
+def _sparse_backend(cfg: Any, sparse: Any, itemsize: int, platform: str) -> str:
+    """The backend a sparse layer of `sparse` runs on `platform` (on this process's GPU: after the kernels' probes)."""
+    from jaxsparse.kernels import resolve_backend
+
+    return resolve_backend(sparse.backend, _half_or_full(itemsize), platform, head_dim=_head_dim(cfg),
+                           block_q=sparse.block_q, block_k=sparse.block_k)
+
+
+def _mask_bytes(cfg: Any, tokens: int, query_tokens: int, sparse: Any, platform: str = "cpu", itemsize: int = 4) -> int:
     """The block mask of one sparse global layer of `sparse` (a `SparseConfig`; None or dense: nothing): the
     bool map and the int32 indices of every key block per row (the counts are data) for the local query
     blocks against all key blocks, in the config's block sizes, plus the float32 working set of one row
-    chunk. On TPU the kernel (`kernels.pallas_tpu`, `auto` there) adds its padded, flattened int32 copy of
-    the indices (its scalar-prefetch table)."""
+    chunk; plus the index copy of the backend that runs (`INDEX_COPIES`: the Triton and the TPU kernels'
+    tables), as `kernels.resolve_backend` chooses it for inputs of `itemsize` bytes on `platform`."""
     if sparse is None or sparse.is_dense:
         return 0
     from jaxsparse.kernels.mask import MASK_CHUNK_BYTES
@@ -112,8 +137,32 @@ def _mask_bytes(cfg: Any, tokens: int, query_tokens: int, sparse: Any, platform:
     heads = getattr(cfg, "num_heads", 16)
     rows, key_blocks = -(-query_tokens // sparse.block_q), -(-tokens // sparse.block_k)
     pairs = heads * rows * key_blocks
-    index_bytes = 4 * (2 if platform == "tpu" else 1)
+    index_bytes = 4 * (1 + INDEX_COPIES.get(_sparse_backend(cfg, sparse, itemsize, platform), 0))
     return int(pairs * (1 + index_bytes)) + 4 * min(MASK_CHUNK_BYTES, 4 * pairs)  # scores, probs, sort, counts
+
+
+def _dense_attention_bytes(cfg: Any, frames: int, grid: int, special: int, itemsize: int, platform: str,
+                           sparse: Any) -> int:
+    """What the dense attention calls of one block hold beyond their operands, on an accelerator, for the
+    implementation `kernels.choose_dense_implementation` picks there (on this process's GPU: after cuDNN's
+    probe): nothing with cuDNN's flash attention, the logits where XLA takes them whole (the fallback when
+    cuDNN does not apply or failed). On CPU 0: the calibrated `CPU_ATTENTION_BUDGET` covers it."""
+    if platform == "cpu":
+        return 0
+    from jaxsparse.kernels.dense import choose_dense_implementation, dense_working_bytes
+
+    heads, dim, per_frame = getattr(cfg, "num_heads", 16), _head_dim(cfg), special + grid
+    tokens = frames * per_frame
+    dtype = _half_or_full(itemsize)
+    calls = [(frames, per_frame, per_frame)]  # frame attention: every frame's tokens
+    calls.append((1, frames * special, tokens) if sparse is not None and not sparse.is_dense else (1, tokens, tokens))
+    worst = 0
+    for batch, q_len, k_len in calls:
+        q = jax.ShapeDtypeStruct((batch, q_len, heads, dim), dtype)
+        k = jax.ShapeDtypeStruct((batch, k_len, heads, dim), dtype)
+        implementation = choose_dense_implementation(q, k, platform)
+        worst = max(worst, dense_working_bytes(batch, heads, q_len, k_len, implementation))
+    return worst
 
 
 def sparse_of(sparse: Any, cdf_threshold: float | None, where: str) -> Any:
@@ -152,7 +201,7 @@ def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: 
     block = 12 * tokens * cfg.embed_dim * work  # one block's working set (qkv, MLP hidden, residual)
     # a global attention: the local q/k/v, what the sequence-parallel variant holds of the others' K/V
     # (`attention`) and a sparse layer's block mask
-    mask = _mask_bytes(cfg, (sequence_frames or frames) * grid, frames * grid, sparse, platform)
+    mask = _mask_bytes(cfg, (sequence_frames or frames) * grid, frames * grid, sparse, platform, itemsize)
     global_attention = 3 * tokens * cfg.embed_dim * work + attention + mask
     chunk = chunk_rows(frames, cfg.frames_chunk_size)  # the heads' frames per chunk
     heads = 0
@@ -164,7 +213,8 @@ def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: 
         fused = chunk * (8 * height // p) * (8 * width // p) * head.features * head_bytes  # at 8x the patch grid
         heads = max(heads, full + fused)  # the heads run one after the other
     # (the geometry of the fields runs after the heads' buffers are freed; the fields are the outputs)
-    return kept + max(block, global_attention, heads) + CPU_ATTENTION_BUDGET
+    dense = _dense_attention_bytes(cfg, frames, grid, cfg.num_special, itemsize, platform, sparse)
+    return kept + max(block, global_attention, heads) + CPU_ATTENTION_BUDGET + dense
 
 
 def _generic_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int, attention: int = 0, *,
@@ -173,9 +223,10 @@ def _generic_activations(cfg: Any, frames: int, height: int, width: int, itemsiz
     p = cfg.patch_size
     tokens = frames * (1 + (height // p) * (width // p))
     work = _work_itemsize(itemsize, platform)
-    mask = _mask_bytes(cfg, (sequence_frames or frames) * (height // p) * (width // p),
-                       frames * (height // p) * (width // p), sparse, platform)
-    return 12 * tokens * _width(cfg) * work + attention + mask + frames * height * width * _FIELD_CHANNELS * 4
+    grid = (height // p) * (width // p)
+    mask = _mask_bytes(cfg, (sequence_frames or frames) * grid, frames * grid, sparse, platform, itemsize)
+    dense = _dense_attention_bytes(cfg, frames, grid, 1, itemsize, platform, sparse)
+    return 12 * tokens * _width(cfg) * work + attention + mask + dense + frames * height * width * _FIELD_CHANNELS * 4
 
 
 @functools.lru_cache(maxsize=16)

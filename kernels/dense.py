@@ -1,7 +1,8 @@
 """Dense attention: the best kernel of the platform, memory-bounded where XLA's would not fit.
 
 `dense_attention` picks, at trace time:
-- GPU, bf16/fp16: cuDNN flash attention (`jax.nn.dot_product_attention(implementation="cudnn")`);
+- GPU, bf16/fp16: cuDNN flash attention (`jax.nn.dot_product_attention(implementation="cudnn")`) once its probe
+  passed on this GPU (`kernels.gpu_dispatch`: if cuDNN fails to compile here, one warning, then XLA);
 - otherwise the whole `[B, H, Tq, Tk]` logits in one step ("xla") when they fit the platform's budget in
   `XLA_LOGITS_BUDGET_BYTES`: `jax.nn.dot_product_attention` for float32, for 16-bit inputs the same
   computation with both dots accumulating in float32 (`full_attention`; jax's keeps softmax x V in 16 bits);
@@ -20,9 +21,11 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
+from jaxsparse.kernels import gpu_dispatch
 from jaxsparse.kernels.common import (
     accumulation_dtype,
     balanced_chunks,
@@ -160,13 +163,33 @@ def _xla_or_chunked(q: jax.Array, k: jax.Array, platform: str) -> str:
 
 
 def choose_dense_implementation(q: jax.Array, k: jax.Array, platform: str | None = None) -> str:
-    """The implementation `dense_attention` picks for these shapes on `platform` (default backend)."""
-    platform = jax.default_backend() if platform is None else platform
-    if platform == "gpu" and _cudnn_supports(q):
+    """The implementation `dense_attention` picks for these shapes on `platform` (default: this process's).
+
+    On this process's GPU cuDNN is picked once it passed its probe (`gpu_dispatch.cudnn_works`); for a GPU
+    named by `platform` from elsewhere, as if it did."""
+    here = gpu_dispatch.current_platform()
+    platform = here if platform is None else platform
+    if platform == "gpu" and _cudnn_supports(q) and (platform != here or gpu_dispatch.cudnn_works(
+            gpu_dispatch.KernelConfig("gpu", gpu_dispatch.compute_capability(), jnp.dtype(q.dtype).name, q.shape[-1]))):
         return "cudnn"
     if q.dtype == jnp.float64:  # jax.nn.dot_product_attention keeps its softmax in float32
         return "chunked"
     return _xla_or_chunked(q, k, platform)
+
+
+def dense_working_bytes(batch: int, heads: int, q_len: int, k_len: int, implementation: str) -> int:
+    """Bytes `implementation` holds beyond q, k, v and the output for one call (float32 logits): none for
+    cuDNN's flash attention, the logits and their exponentials for "xla", three tiles' worth for "chunked"."""
+    if implementation == "cudnn":
+        return 0
+    if implementation == "xla":
+        return 2 * batch * heads * q_len * k_len * 4
+    return 3 * TILE_LOGITS_BYTES
+
+
+@functools.cache
+def _warn_once(message: str) -> None:
+    warnings.warn(message, gpu_dispatch.KernelFallbackWarning, stacklevel=4)
 
 
 def dense_attention(
@@ -180,7 +203,7 @@ def dense_attention(
     """Dense softmax attention q `[B, Tq, H, D]` over k, v `[B, Tk, H, D]` -> `[B, Tq, H, D]`.
 
     implementation: None picks the best for the platform (module docstring); or one of
-    "xla", "cudnn", "chunked".
+    "xla", "cudnn", "chunked" (an explicit "cudnn" raises where cuDNN does not take the call).
     """
     check_qkv(q, k, v, "dense_attention")
     if implementation is not None and implementation not in IMPLEMENTATIONS:
@@ -193,9 +216,12 @@ def dense_attention(
     if chosen == "cudnn" and implementation is None:
         try:
             return jax.nn.dot_product_attention(q, k, v, scale=scale, implementation="cudnn")
-        except (ValueError, NotImplementedError, RuntimeError):
-            # cuDNN rejects some shapes/versions at trace time; fall back to the non-cuDNN choice.
-            chosen = _xla_or_chunked(q, k, jax.default_backend())
+        except (ValueError, NotImplementedError, RuntimeError) as error:
+            # cuDNN rejects some shapes/versions at trace time (the probe's shapes passed); XLA takes this call.
+            chosen = _xla_or_chunked(q, k, gpu_dispatch.current_platform())
+            reason = f"{type(error).__name__}: {str(error).splitlines()[0][:300]}"
+            _warn_once(f"jaxsparse: cuDNN attention rejected q {q.shape} k {k.shape} {q.dtype} ({reason}); using "
+                       f"{chosen!r} for these shapes")
     if chosen == "chunked":
         return chunked_attention(q, k, v, scale=scale)
     if chosen == "xla" and jnp.dtype(q.dtype).itemsize == 2:

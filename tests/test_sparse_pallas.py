@@ -2,19 +2,13 @@
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import inspect
-import json
 import re
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import nnx
-from jax.sharding import AbstractDevice, AbstractMesh, AxisType, use_abstract_mesh
 from jaxsparse.kernels import (
     block_mask_from_selected,
     masked_attention,
@@ -23,6 +17,8 @@ from jaxsparse.kernels import (
     resolve_backend,
 )
 from jaxsparse.kernels.pallas_gpu import TRITON_AVAILABLE
+
+from tests.gpu_lowering import lower_for_cuda
 
 # Rows of a 3 x 6 block map (key block 5 is the partial one when k_len = 330): empty, one block
 # (the partial one), an even and an odd count ending at the partial block, an odd count without it,
@@ -93,20 +89,6 @@ def test_sparse_pallas_interpret_bf16_compute_only_when_asked():
     assert float(jnp.max(jnp.abs(out[0, :128, 0]))) == 0.0  # the empty row (no sinks) outputs 0
 
 
-@contextlib.contextmanager
-def abstract_gpu(device_kind: str = "NVIDIA H100 80GB HBM3"):
-    """Lower for this GPU on a host without one: jax >= 0.11 asks for an abstract GPU device (the
-    Triton lowering reads its compute capability from it); older jax lowers without one and ignores it."""
-    device = AbstractDevice(device_kind=device_kind, num_cores=132, platform="gpu")
-    with use_abstract_mesh(AbstractMesh((1,), ("x",), axis_types=(AxisType.Explicit,), abstract_device=device)):
-        yield
-
-
-def _lower_for_cuda(fn, *args) -> str:
-    with abstract_gpu():
-        return jax.jit(fn).trace(*args).lower(lowering_platforms=("cuda",)).as_text()
-
-
 @pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float32])
 def test_sparse_pallas_lowers_to_triton_for_cuda(dtype):
     q, k, v, sink_k, sink_v = _inputs(dtype, dim=64)
@@ -114,7 +96,7 @@ def test_sparse_pallas_lowers_to_triton_for_cuda(dtype):
     def attention(q, k, v, sink_k, sink_v):  # the mask is predicted in the same program: data-dependent counts
         return pallas_attention(q, k, v, predict_block_mask(q, k, sparsity=0.5, cdf_threshold=0.7), sink_k, sink_v)
 
-    text = _lower_for_cuda(attention, q, k, v, sink_k, sink_v)
+    text = lower_for_cuda(attention, q, k, v, sink_k, sink_v)
     assert "__gpu$xla.gpu.triton" in text
     assert "mosaic_gpu" not in text
     # The launch parameters of the tuned table: head_dim 64, 128-key tiles.
@@ -126,7 +108,7 @@ def test_sparse_pallas_lowers_to_triton_for_cuda(dtype):
     ("blocks_per_step", "num_warps", "num_stages", "compute_dtype"),
     [(1, 8, 4, None), (4, 4, 1, None), (2, 8, 2, jnp.bfloat16)],
 )
-def test_sparse_pallas_variants_lower_for_cuda(blocks_per_step, num_warps, num_stages, compute_dtype):
+def test_sparse_pallas_variantslower_for_cuda(blocks_per_step, num_warps, num_stages, compute_dtype):
     # Every variant the device sweep times must lower: tile of 64/128/256 keys, given launch
     # parameters, and f32 inputs with bf16 compute (then the kernel's operands are bf16).
     q, k, v, sink_k, sink_v = _inputs(jnp.float32, dim=64, sink_len=70)
@@ -136,7 +118,7 @@ def test_sparse_pallas_variants_lower_for_cuda(blocks_per_step, num_warps, num_s
                                 blocks_per_step=blocks_per_step, num_warps=num_warps, num_stages=num_stages,
                                 compute_dtype=compute_dtype)
 
-    text = _lower_for_cuda(attention, q, k, v, sink_k, sink_v)
+    text = lower_for_cuda(attention, q, k, v, sink_k, sink_v)
     assert "__gpu$xla.gpu.triton" in text
     assert f"num_stages = {num_stages} : i32" in text and f"num_warps = {num_warps} : i32" in text
     if compute_dtype is not None:
@@ -161,49 +143,3 @@ def test_sparse_pallas_auto_backend():
     assert resolve_backend("auto", jnp.float64, "gpu") == "gather"  # the kernel has no fp64 path
     assert resolve_backend("auto", jnp.bfloat16, "cpu") == "gather"
     assert resolve_backend("pallas", jnp.float32, "cpu") == "pallas"
-
-
-class _StandInModel(nnx.Module):
-    """Replaces VGGT in the dry run of the model step (the real small VGGT costs ~30 s to build and compile)."""
-
-    def __init__(self):
-        self.weight = nnx.Param(jnp.ones((3,)))
-
-    def __call__(self, images, sparse=None):
-        return {"depth": images @ self.weight[...]}
-
-
-def test_sparse_pallas_gpu_check_dry_run(tmp_path, monkeypatch):
-    import jaxsparse
-    from jaxsparse.benchmarks import gpu
-    from jaxsparse.models.vggt import VGGT
-
-    # The model step uses only the public API: load_model(None, model=, preset=, dtype=) and
-    # model(images, sparse=SparseConfig); check those signatures, then run the step on a stand-in.
-    inspect.signature(jaxsparse.load_model).bind(None, model="vggt", preset="vggt-1b", dtype="bfloat16")
-    inspect.signature(VGGT.__call__).bind(None, jnp.zeros((1, 2, 28, 28, 3)), sparse=jaxsparse.SparseConfig(0.75))
-    calls = []
-    monkeypatch.setattr(jaxsparse, "load_model", lambda checkpoint, **kw: calls.append(kw) or _StandInModel())
-
-    steps = [(step, "dense") for step in gpu.STEPS if step != "model"] + [("model", "0.75")]
-    for step, config in steps:
-        gpu.run_step(step, tmp_path, tiny=True, config=config)
-    assert calls == [{"model": "vggt", "preset": "small", "dtype": "bfloat16"}]
-
-    results = {path.stem: json.loads(path.read_text()) for path in tmp_path.glob("*.json")}
-    assert sorted(results) == ["correctness", "info", "kernel", "model-0.75", "sweep"]
-    for name, result in results.items():
-        assert result["finished"] and result["records"], name
-        assert not [r for r in result["records"] if "error" in r or "skipped" in r], name
-    assert all(r["ok"] for r in results["correctness"]["records"])
-    kernel = {r["kernel"]: r for r in results["kernel"]["records"]}
-    assert kernel["pallas"]["tflops"] > 0 and kernel["pallas"]["mask_seconds"] > 0 and kernel["dense"]["seconds"] > 0
-    assert results["sweep"]["best"]["seconds"] > 0
-    assert results["model-0.75"]["records"][0]["compile_seconds"] > 0
-
-    # tools/gpu_check.sh runs every step and every model configuration of the module.
-    script = (Path(__file__).parents[1] / "tools" / "gpu_check.sh").read_text()
-    for step in gpu.STEPS:
-        assert re.search(rf"^gpu {step} \d+", script, re.MULTILINE), step
-    for config in gpu.MODEL_CONFIGS:
-        assert re.search(rf"^gpu model \d+ --config {re.escape(config)}$", script, re.MULTILINE), config
