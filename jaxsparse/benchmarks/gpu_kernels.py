@@ -11,18 +11,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsparse.benchmarks.gpu import (
+from jaxsparse.benchmarks.gpu_common import (
     TOLERANCE,
     Sizes,
     StepRecords,
-    _compile,
-    _error_text,
-    _global_inputs,
-    _on_gpu,
-    _over_budget,
-    _rule,
-    _seconds,
+    compile_timed,
+    error_text,
+    global_inputs,
+    on_gpu,
+    over_budget,
+    ratio_rule,
     sparse_kernel,
+    time_calls,
 )
 
 
@@ -59,7 +59,7 @@ def step_correctness(records: StepRecords, sizes: Sizes, args) -> None:
                 "frames": sizes.check_frames, "patch_tokens": sizes.check_frames * sizes.check_patch,
                 "sink_tokens": sizes.check_frames * sizes.special, "heads": sizes.heads, "head_dim": sizes.head_dim}
         skip = why_not or _unsupported(args.kernel, dtype_name, compute, sizes)
-        if skip is None and _over_budget(records, args):
+        if skip is None and over_budget(records, args):
             skip = "step time budget spent"
         if skip is not None:
             for rho in rhos:
@@ -69,7 +69,7 @@ def step_correctness(records: StepRecords, sizes: Sizes, args) -> None:
             check = _check_program(kernel, sizes, jnp.dtype(dtype_name), compute, args.seed)
         except Exception as error:
             for rho in rhos:
-                records.add({**base, "sparsity": rho, "error": _error_text(error)})
+                records.add({**base, "sparsity": rho, "error": error_text(error)})
             continue
         for rho in rhos:
             record = {**base, "sparsity": rho}
@@ -78,7 +78,7 @@ def step_correctness(records: StepRecords, sizes: Sizes, args) -> None:
                 record["ok"] = bool(record["max_abs_error"] <= record["tolerance"] and record["finite"]
                                     and record["out_dtype"] == dtype_name)
             except Exception as error:  # one failing case must not hide the others
-                record["error"] = _error_text(error)
+                record["error"] = error_text(error)
             records.add(record)
 
 
@@ -86,7 +86,7 @@ def _check_program(kernel: Callable, sizes: Sizes, dtype, compute: str | None, s
     """rho -> the kernel vs masked on one draw, one compiled program for every rho."""
     from jaxsparse.kernels import masked_attention, predict_block_mask
 
-    (qs, q), (ks, k), (vs, v) = _global_inputs(sizes.check_frames, sizes.check_patch, sizes, dtype, seed)
+    (qs, q), (ks, k), (vs, v) = global_inputs(sizes.check_frames, sizes.check_patch, sizes, dtype, seed)
     variant = {} if compute is None else {"compute_dtype": jnp.dtype(compute)}
     traced = {}
 
@@ -101,10 +101,10 @@ def _check_program(kernel: Callable, sizes: Sizes, dtype, compute: str | None, s
         return (error, jnp.max(jnp.abs(reference)), jnp.all(jnp.isfinite(out)), jnp.min(mask.counts),
                 jnp.max(mask.counts))
 
-    compiled, compile_seconds = _compile(check, q, k, v, ks, vs, _rule(0.5))
+    compiled, compile_seconds = compile_timed(check, q, k, v, ks, vs, ratio_rule(0.5))
 
     def run(rho: float) -> dict:
-        error, scale, finite, counts_min, counts_max = jax.device_get(compiled(q, k, v, ks, vs, _rule(rho)))
+        error, scale, finite, counts_min, counts_max = jax.device_get(compiled(q, k, v, ks, vs, ratio_rule(rho)))
         return {"max_abs_error": float(error), "max_abs_reference": float(scale), "finite": bool(finite),
                 "counts_min": int(counts_min), "counts_max": int(counts_max), "out_dtype": str(traced["out_dtype"]),
                 "tolerance": TOLERANCE[compute or dtype.name], "compile_seconds": compile_seconds}
@@ -124,17 +124,17 @@ def step_kernel(records: StepRecords, sizes: Sizes, args) -> None:
     if why_not is not None:
         records.add({**base, "skipped": why_not})
         return
-    (qs, q), (ks, k), (vs, v) = _global_inputs(sizes.frames, sizes.patch, sizes, dtype, args.seed)
+    (qs, q), (ks, k), (vs, v) = global_inputs(sizes.frames, sizes.patch, sizes, dtype, args.seed)
     flops_per_pair = 4 * sizes.head_dim  # QK^T and PV, a multiply-add is 2 FLOPs (pairs count heads)
 
-    implementation = "cudnn" if _on_gpu() else None  # XLA stands in on a CPU dry run
+    implementation = "cudnn" if on_gpu() else None  # XLA stands in on a CPU dry run
     dense_record = {**base, "kernel": "dense", "implementation": implementation or "xla"}
     dense_tflops = dense_seconds = None
     try:
         full = [jnp.concatenate(pair, axis=1) for pair in ((qs, q), (ks, k), (vs, v))]
-        dense, compile_seconds = _compile(
+        dense, compile_seconds = compile_timed(
             lambda q, k, v: jax.nn.dot_product_attention(q, k, v, implementation=implementation), *full)
-        times = _seconds(dense, full, sizes.repeats)
+        times = time_calls(dense, full, sizes.repeats)
         dense_seconds = statistics.median(times)
         pairs = sizes.heads * tokens**2
         dense_tflops = flops_per_pair * pairs / dense_seconds / 1e12
@@ -142,27 +142,28 @@ def step_kernel(records: StepRecords, sizes: Sizes, args) -> None:
                             computed_pairs=pairs, tflops=dense_tflops)
         del full
     except Exception as error:
-        dense_record["error"] = _error_text(error)
+        dense_record["error"] = error_text(error)
     records.add(dense_record)
 
     try:  # one program for the mask of every rho, one for the kernel (the mask is data)
-        predict, mask_compile = _compile(lambda q, k, rule: predict_block_mask(q, k, rule=rule), q, k, _rule(0.5))
-        mask = predict(q, k, _rule(0.5))
-        compiled, compile_seconds = _compile(kernel, q, k, v, mask, ks, vs)
+        predict, mask_compile = compile_timed(lambda q, k, rule: predict_block_mask(q, k, rule=rule), q, k,
+                                              ratio_rule(0.5))
+        mask = predict(q, k, ratio_rule(0.5))
+        compiled, compile_seconds = compile_timed(kernel, q, k, v, mask, ks, vs)
     except Exception as error:
-        records.add({**base, "error": _error_text(error)})
+        records.add({**base, "error": error_text(error)})
         return
     for rho in sizes.kernel_sparsity:
         record = {**base, "sparsity": rho, "compile_seconds": compile_seconds, "mask_compile_seconds": mask_compile}
-        if _over_budget(records, args):
+        if over_budget(records, args):
             records.add({**record, "skipped": "step time budget spent"})
             continue
         try:
-            rule = _rule(rho)
+            rule = ratio_rule(rho)
             mask = predict(q, k, rule)
-            mask_times = _seconds(predict, (q, k, rule), sizes.repeats)
+            mask_times = time_calls(predict, (q, k, rule), sizes.repeats)
             pairs = _computed_pairs(mask, qs.shape[1])
-            times = _seconds(compiled, (q, k, v, mask, ks, vs), sizes.repeats)
+            times = time_calls(compiled, (q, k, v, mask, ks, vs), sizes.repeats)
             seconds = statistics.median(times)
             tflops = flops_per_pair * pairs / seconds / 1e12
             record.update(block_sparsity=float(mask.block_sparsity()), mask_seconds=statistics.median(mask_times),
@@ -170,7 +171,7 @@ def step_kernel(records: StepRecords, sizes: Sizes, args) -> None:
                           speedup_vs_dense=dense_seconds / seconds if dense_seconds else None,
                           tflops_fraction_of_dense=tflops / dense_tflops if dense_tflops else None)
         except Exception as error:
-            record["error"] = _error_text(error)
+            record["error"] = error_text(error)
         records.add(record)
 
 
@@ -178,18 +179,18 @@ def step_sweep(records: StepRecords, sizes: Sizes, args) -> None:
     from jaxsparse.kernels import pallas_attention, predict_block_mask
     from jaxsparse.kernels.pallas_mosaic_gpu import mosaic_gpu_attention
 
-    (qs, q), (ks, k), (vs, v) = _global_inputs(sizes.frames, sizes.patch, sizes, jnp.bfloat16, args.seed)
+    (qs, q), (ks, k), (vs, v) = global_inputs(sizes.frames, sizes.patch, sizes, jnp.bfloat16, args.seed)
     rho = sizes.sweep_sparsity
     mask = jax.jit(lambda q, k: predict_block_mask(q, k, sparsity=rho))(q, k)
     pairs = _computed_pairs(mask, qs.shape[1])
-    interpret = not _on_gpu()
+    interpret = not on_gpu()
     variants = [("pallas", dict(zip(("blocks_per_step", "num_warps", "num_stages"), v, strict=True)))
                 for v in dict.fromkeys(sizes.sweep_variants)]
     variants += [("mosaic_gpu", {"stages": stages}) for stages in sizes.sweep_stages]
     for name, variant in variants:
         record = {"kernel": name, "sparsity": rho, **variant, "patch_tokens": q.shape[1], "heads": sizes.heads,
                   "head_dim": sizes.head_dim, "computed_pairs": pairs}
-        why_not = sparse_kernel(name)[1] or ("step time budget spent" if _over_budget(records, args) else None)
+        why_not = sparse_kernel(name)[1] or ("step time budget spent" if over_budget(records, args) else None)
         if why_not is not None:
             records.add({**record, "skipped": why_not})
             continue
@@ -198,13 +199,13 @@ def step_sweep(records: StepRecords, sizes: Sizes, args) -> None:
                 kernel = functools.partial(pallas_attention, interpret=interpret, **variant)
             else:
                 kernel = functools.partial(mosaic_gpu_attention, interpret=interpret, **variant)
-            compiled, compile_seconds = _compile(kernel, q, k, v, mask, ks, vs)
-            times = _seconds(compiled, (q, k, v, mask, ks, vs), max(1, sizes.repeats - 2))
+            compiled, compile_seconds = compile_timed(kernel, q, k, v, mask, ks, vs)
+            times = time_calls(compiled, (q, k, v, mask, ks, vs), max(1, sizes.repeats - 2))
             seconds = statistics.median(times)
             record.update(seconds=seconds, samples=times, compile_seconds=compile_seconds,
                           tflops=4 * sizes.head_dim * pairs / seconds / 1e12)
         except Exception as error:
-            record["error"] = _error_text(error)
+            record["error"] = error_text(error)
         records.add(record)
     best = {}
     for record in records.payload["records"]:
