@@ -11,6 +11,11 @@ layout); tokens of a global call are in model order, frame-major, each frame bei
 Sparse global attention (paper semantics, the fixtures' `out_ideal`): special queries attend densely
 to all tokens; patch queries attend, in one softmax, to the patch-key blocks selected by
 `predict_block_mask` (blocks of the frame-major patch sequence) plus every special key.
+
+`layer_mode(config, layer, skip)` is the one answer to "is this run / global layer dense, sparse or
+skipped": every caller (the forward options, the alternating layers, the kernels' choice here, the
+sequence-parallel attention, the memory estimate) asks it. This module knows nothing about meshes: the
+sequence-parallel attention is `jaxsparse.parallel`, chosen by `layers.run_alternating`.
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ import numpy as np
 
 from jaxsparse.kernels import BACKENDS, block_sparse_attention, dense_attention, predict_block_mask
 from jaxsparse.kernels.mask import (
+    BLOCK_K,
+    BLOCK_Q,
     POOLINGS,
     SPARGE_SIMILARITY,
     BlockMask,
@@ -43,10 +50,12 @@ Projection = dict[str, jax.Array]
 
 @dataclasses.dataclass(frozen=True)
 class TokenLayout:
-    """Token layout of one global-attention sequence: `frames x (special + patch)` tokens.
+    """Token layout of one global-attention sequence: `frames x (special + patch)` tokens, then `extra`.
 
     grid_h, grid_w: the patch grid of a frame (row-major patches), when known; needed by the Hilbert
     reordering and by analyses that name patches by (frame, y, x).
+    extra: global-only special tokens after the frames, belonging to no frame (MapAnything's scale token):
+    dense both ways like the frames' special tokens; frame attention never sees them.
     """
 
     frames: int
@@ -54,9 +63,10 @@ class TokenLayout:
     patch: int
     grid_h: int | None = None
     grid_w: int | None = None
+    extra: int = 0
 
     def __post_init__(self):
-        for name in ("frames", "special", "patch"):
+        for name in ("frames", "special", "patch", "extra"):
             value = getattr(self, name)
             if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"TokenLayout: {name} must be a non-negative int, got {value!r}")
@@ -74,7 +84,17 @@ class TokenLayout:
 
     @property
     def tokens(self) -> int:
+        return self.frame_tokens + self.extra
+
+    @property
+    def frame_tokens(self) -> int:
+        """Tokens of the frames (the sequence without the `extra` tokens)."""
         return self.frames * (self.special + self.patch)
+
+    @property
+    def special_tokens(self) -> int:
+        """Special tokens of the sequence: every frame's and the `extra` ones."""
+        return self.frames * self.special + self.extra
 
     def patch_token(self, frame: int, y: int, x: int) -> int:
         """Model-order index of the patch token at (y, x) of `frame` (needs the grid)."""
@@ -96,12 +116,13 @@ def hilbert_order(layout: TokenLayout) -> np.ndarray:
 
 def hilbert_tokens(layout: TokenLayout) -> np.ndarray:
     """Gather indices `[T]` of the model-order sequence: patches of each frame on the Hilbert curve,
-    special tokens in place (`permuted = x[:, order]`; inverse `np.argsort(order)`)."""
+    special (and extra) tokens in place (`permuted = x[:, order]`; inverse `np.argsort(order)`)."""
     if layout.grid_h is None:
         raise ValueError(f"hilbert: the token layout {layout} has no patch grid (grid_h, grid_w)")
     per_frame = np.concatenate([np.arange(layout.special), layout.special + hilbert_gather(layout.grid_h,
                                                                                             layout.grid_w)])
-    return (np.arange(layout.frames)[:, None] * (layout.special + layout.patch) + per_frame[None]).reshape(-1)
+    frames = (np.arange(layout.frames)[:, None] * (layout.special + layout.patch) + per_frame[None]).reshape(-1)
+    return np.concatenate([frames, layout.frame_tokens + np.arange(layout.extra)])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,8 +149,8 @@ class SparseConfig:
         the weights are a traced argument of the forward (`global_attention(..., projection=)`), never
         stored here.
 
-    A dense config (`is_dense`: rho = 0, or every layer excluded) runs the platform's best dense
-    kernel, not the sparse machinery at 100%. "Neither rule given" (`sparsity=None` and no
+    A dense config (`layer_mode(config) == DENSE`: rho = 0, or every layer excluded) runs the platform's
+    best dense kernel, not the sparse machinery at 100%. "Neither rule given" (`sparsity=None` and no
     cdf_threshold) is an error.
 
     rho and tau are data of the compiled program, not its structure: `program()` is the config a
@@ -141,8 +162,8 @@ class SparseConfig:
 
     sparsity: float | None = 0.0
     cdf_threshold: float | None = None
-    block_q: int = 128
-    block_k: int = 64
+    block_q: int = BLOCK_Q
+    block_k: int = BLOCK_K
     pooling: str = "avg"
     backend: str = "auto"
     layers: tuple[int, ...] | None = None
@@ -157,10 +178,12 @@ class SparseConfig:
     rule: SelectionRule | None = dataclasses.field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
-        selector_rule(self.selector, self.sparsity, self.cdf_threshold, "SparseConfig")
+        shares = selector_rule(self.selector, self.sparsity, self.cdf_threshold, "SparseConfig")
         for name in ("sparsity", "cdf_threshold"):  # NumPy scalars -> Python floats (binary64, hashable keys)
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, float(getattr(self, name)))
+        # the host rule of these values, built (and checked) once here; `selection()` hands it out
+        object.__setattr__(self, "_selection", None if self.is_program else SelectionRule.of(*shares))
         check_block_sizes(self.block_q, self.block_k, "SparseConfig")
         if self.specials not in SPECIALS:
             raise ValueError(f"SparseConfig: specials must be one of {SPECIALS}, got {self.specials!r}")
@@ -188,14 +211,8 @@ class SparseConfig:
 
     @property
     def is_dense(self) -> bool:
-        """rho = 0 keeps every block whatever tau is (except for the "cdf" selector, which ignores rho);
-        an empty `layers` makes no layer sparse."""
-        return (self.sparsity == 0 and self.selector != "cdf") or self.layers == ()
-
-    @property
-    def ratio(self) -> float | None:
-        """rho as `predict_block_mask` takes it: None when the ratio rule is off."""
-        return self.sparsity
+        """`layer_mode(self) == DENSE` (no global layer is sparse)."""
+        return layer_mode(self) == DENSE
 
     def selection(self) -> SelectionRule:
         """The `SelectionRule` of this config's rule (the selector's share of rho and tau): the traced
@@ -205,7 +222,7 @@ class SparseConfig:
         if self.is_program:
             raise ValueError("SparseConfig: this is a compiled program's config (program()); its rho and tau "
                              "are traced values: pass them with with_rule(config.selection())")
-        return SelectionRule.of(*selector_rule(self.selector, self.sparsity, self.cdf_threshold, "SparseConfig"))
+        return self._selection
 
     def program(self) -> SparseConfig:
         """The config one compiled program serves for every rho and tau (they become its `rule` argument)."""
@@ -220,13 +237,42 @@ class SparseConfig:
         return dataclasses.replace(self, rule=rule)
 
     def layer_is_sparse(self, index: int) -> bool:
-        if self.is_dense:
-            return False
-        return self.layers is None or index in self.layers
+        """`layer_mode(self, index) == SPARSE`."""
+        return layer_mode(self, index) == SPARSE
 
 
 # the rho a program's config holds in place of the traced value (any non-zero rho: the program is sparse)
 PROGRAM_SPARSITY = 0.5
+
+DENSE, SPARSE, SKIPPED = "dense", "sparse", "skipped"  # the modes of `layer_mode`
+
+
+def layer_mode(config: SparseConfig | None, layer: int | None = None, skip: tuple[int, ...] | None = None) -> str:
+    """The one answer to "is this run (`layer` None) / global layer `layer` dense, sparse or skipped".
+
+    SKIPPED: `layer` is in `skip` (`ForwardOptions.skip_layers`: the whole global block is the identity).
+    DENSE: no config; rho = 0, which keeps every block whatever tau is (as the reference: the ratio count is
+    a lower bound), except for the "cdf" selector, which ignores rho; `layers=()`; or `layer` not in
+    `config.layers`. SPARSE otherwise (for a run: some layer is sparse).
+    """
+    if skip is not None and layer is not None and layer in skip:
+        return SKIPPED
+    if config is None or (config.sparsity == 0 and config.selector != "cdf") or config.layers == ():
+        return DENSE
+    if layer is not None and config.layers is not None and layer not in config.layers:
+        return DENSE
+    return SPARSE
+
+
+def parse_sparsity(text: str, what: str = "--sparsity") -> float | None:
+    """A rho as written on a command line: a number, or "none" for no ratio rule (the CDF rule alone, which
+    needs a cdf threshold). The value is checked where the `SparseConfig` is built."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"{what}: expected a number in [0, 1) or 'none' (CDF rule only), got {text!r}") from None
 
 
 def empty_stats(dtype=jnp.float32) -> dict[str, jax.Array]:
@@ -243,30 +289,26 @@ def frame_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
 
 
 def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = None, observe=None,
-                            projection: Projection | None = None, parallel=None):
+                            projection: Projection | None = None):
     """The attention function of a global block whose rows are frames.
 
     Returns `attend(q, k, v)` for q, k, v `[B*S, P, H, D]` (row = one frame of `layout`, P = special +
     patch tokens): the S frames of each sequence are joined frame-major into one `[B, S*P, H, D]`
-    sequence for `global_attention`, and the output is split back into frame rows.
+    sequence for `global_attention`, and the output is split back into frame rows. With `layout.extra`
+    (global-only tokens) each of q, k, v is a pair (frame rows, extra `[B, E, H, D]`), appended after the
+    frames, and the output is the pair of their outputs.
     observe: optional capture hook `observe(q, k, v, out) -> dict of arrays` on the joined `[B, T, H, D]`
     arrays (the model's own q/k after qk-norm and RoPE); its result is returned as `stats["capture"]`.
     projection: this layer's learned block-score projection (see `global_attention`).
-    parallel: a `jaxsparse.sharding.SequenceParallel` (frames split over a mesh): the same attention,
-    sequence-parallel (`jaxsparse.sharding.frames_global_attention`).
+    (Frames split over a mesh: `jaxsparse.parallel.SequenceParallel.global_attention`, the same attention.)
     """
-    if parallel is not None:
-        if observe is not None:
-            raise ValueError("capture: attention capture is not supported with a mesh; run the analysis on one device")
-        if projection is not None or (config is not None and config.projections):
-            raise ValueError("projections: learned block-score projections are not supported with a mesh; "
-                             "run them on one device")
-        from jaxsparse import sharding
-
-        return sharding.frames_global_attention(layout, config, parallel)
     per_frame = layout.special + layout.patch
 
-    def attend(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    def attend(q, k, v):
+        extra = None
+        if layout.extra:
+            (q, q_extra), (k, k_extra), (v, v_extra) = q, k, v
+            extra = (q_extra, k_extra, v_extra)
         rows, tokens, heads, dim = q.shape
         if tokens != per_frame or rows % layout.frames:
             raise ValueError(
@@ -274,47 +316,53 @@ def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = N
                 f"x {per_frame} tokens ({layout})"
             )
 
-        def joined(a):
-            return a.reshape(rows // layout.frames, layout.tokens, heads, dim)
+        def joined(a, tail):
+            seq = a.reshape(rows // layout.frames, layout.frame_tokens, heads, dim)
+            return seq if tail is None else jnp.concatenate([seq, tail], axis=1)
 
-        q_seq, k_seq, v_seq = joined(q), joined(k), joined(v)
+        q_seq, k_seq, v_seq = (joined(a, None if extra is None else extra[i]) for i, a in enumerate((q, k, v)))
         out, stats = global_attention(q_seq, k_seq, v_seq, layout, config, projection)
         if observe is not None:
             stats = {**stats, "capture": observe(q_seq, k_seq, v_seq, out)}
-        return out.reshape(rows, tokens, heads, dim), stats
+        framed = out[:, : layout.frame_tokens].reshape(rows, tokens, heads, dim)
+        return (framed if extra is None else (framed, out[:, layout.frame_tokens :])), stats
 
     return attend
 
 
 def split_tokens(x: jax.Array, layout: TokenLayout) -> tuple[jax.Array, jax.Array]:
-    """`[B, T, H, D]` in model order -> (special `[B, F*S, H, D]`, patch `[B, F*P, H, D]`), frame-major."""
+    """`[B, T, H, D]` in model order -> (special `[B, F*S + E, H, D]`, patch `[B, F*P, H, D]`), frame-major;
+    the layout's `extra` tokens (E) follow the frames' special tokens."""
     batch, _, heads, dim = x.shape
-    frames = x.reshape(batch, layout.frames, layout.special + layout.patch, heads, dim)
+    frames = x[:, : layout.frame_tokens].reshape(batch, layout.frames, layout.special + layout.patch, heads, dim)
     special = frames[:, :, : layout.special].reshape(batch, layout.frames * layout.special, heads, dim)
     patch = frames[:, :, layout.special :].reshape(batch, layout.frames * layout.patch, heads, dim)
+    if layout.extra:
+        special = jnp.concatenate([special, x[:, layout.frame_tokens :]], axis=1)
     return special, patch
 
 
 def merge_tokens(special: jax.Array, patch: jax.Array, layout: TokenLayout) -> jax.Array:
     """Inverse of `split_tokens`."""
     batch, _, heads, dim = patch.shape
+    own = layout.frames * layout.special
     frames = jnp.concatenate(
         [
-            special.reshape(batch, layout.frames, layout.special, heads, dim),
+            special[:, :own].reshape(batch, layout.frames, layout.special, heads, dim),
             patch.reshape(batch, layout.frames, layout.patch, heads, dim),
         ],
         axis=2,
-    )
-    return frames.reshape(batch, layout.tokens, heads, dim)
+    ).reshape(batch, layout.frame_tokens, heads, dim)
+    return jnp.concatenate([frames, special[:, own:]], axis=1) if layout.extra else frames
 
 
 def skipped_fraction(mask: BlockMask, layout: TokenLayout, dtype=jnp.float32) -> jax.Array:
     """Fraction of the `T x T` query-key token pairs not computed, averaged over batch and heads.
 
     Computed: every special row (all T keys) and, per patch query, every special key plus the valid
-    tokens of its selected patch-key blocks (a partial last block counts its tokens, not 64).
+    tokens of its selected patch-key blocks (a partial last block counts its tokens, not `block_k`).
     """
-    tokens, special = layout.tokens, layout.frames * layout.special
+    tokens, special = layout.tokens, layout.special_tokens
     rows = np.minimum(mask.block_q, mask.q_len - mask.block_q * np.arange(mask.num_q_blocks))
     keys = np.minimum(mask.block_k, mask.k_len - mask.block_k * np.arange(mask.num_k_blocks))
     patch_pairs = jnp.einsum(
@@ -356,7 +404,7 @@ def global_attention(
             f"global_attention: config must be a SparseConfig or None, got {type(config).__name__}"
         )
     stats_dtype = jnp.promote_types(q.dtype, jnp.float32)
-    if config is None or config.is_dense or layout.patch == 0:
+    if layer_mode(config) != SPARSE or layout.patch == 0:
         return dense_attention(q, k, v), empty_stats(stats_dtype)
     check_layer_projection(config, projection, "global_attention")
     if config.hilbert:
@@ -422,17 +470,17 @@ def _sparse_attention(q, k, v, layout: TokenLayout, config: SparseConfig, stats_
     k_special, k_patch = split_tokens(k, layout)
     v_special, v_patch = split_tokens(v, layout)
     mask = predict_mask(q_patch, k_patch, config, projection)
-    if config.specials == "reference_quirk" and layout.special:
+    if config.specials == "reference_quirk" and layout.special_tokens:
         kernel_mask = append_key_blocks(mask, k_patch.shape[1] + k_special.shape[1])
         k_cat = jnp.concatenate([k_patch, k_special], axis=1)
         v_cat = jnp.concatenate([v_patch, v_special], axis=1)
         out_patch = block_sparse_attention(q_patch, k_cat, v_cat, kernel_mask, backend=config.backend)
-        special_pairs = float(layout.frames * layout.special * tokens)
+        special_pairs = float(layout.special_tokens * tokens)
         skipped = 1 - (special_pairs + jnp.mean(computed_fraction(kernel_mask, stats_dtype))) / float(tokens * tokens)
     else:
-        sinks = {"sink_k": k_special, "sink_v": v_special} if layout.special else {}
+        sinks = {"sink_k": k_special, "sink_v": v_special} if layout.special_tokens else {}
         out_patch = block_sparse_attention(q_patch, k_patch, v_patch, mask, backend=config.backend, **sinks)
         skipped = skipped_fraction(mask, layout, stats_dtype)
-    out_special = dense_attention(q_special, k, v) if layout.special else q_special
+    out_special = dense_attention(q_special, k, v) if layout.special_tokens else q_special
     stats = {"block_sparsity": mask.block_sparsity(stats_dtype), "skipped_fraction": skipped}
     return merge_tokens(out_special, out_patch, layout), stats

@@ -33,6 +33,8 @@ import jax
 import numpy as np
 from PIL import Image
 
+from jaxsparse import resources
+
 DEFAULT_PATCH_SIZE = 14  # VGGT and pi3 (DINOv2 /14); models pass their own patch size
 VGGT_TARGET_SIZE = 518
 PI3_PIXEL_LIMIT = 255_000
@@ -100,6 +102,8 @@ def load_images(source: ImageSource) -> LoadedImages:
     if isinstance(source, Sequence):
         if len(source) == 0:
             raise ImageInputError("images: got an empty list; at least one image is required")
+        paths = [Path(item) for item in source if isinstance(item, (str, os.PathLike))]
+        check_decode_budget([_header_size(p) for p in paths if p.is_file()], "images")
         frames, names = [], []
         for index, item in enumerate(source):
             if isinstance(item, (str, os.PathLike)):
@@ -138,7 +142,39 @@ def _load_directory(directory: Path) -> LoadedImages:
         raise ImageInputError(
             f"images: directory {directory} contains no image files (looked for {', '.join(IMAGE_SUFFIXES)})"
         )
+    check_decode_budget([_header_size(p) for p in files], f"images in {directory}")
     return LoadedImages(tuple(_load_file(p) for p in files), tuple(p.name for p in files))
+
+
+# Bytes per decoded pixel held while loading and preprocessing: the RGB frame (3) and its float32 copy at
+# the original size during the resize (12).
+DECODED_BYTES_PER_PIXEL = 15
+
+
+def check_decode_budget(sizes: Sequence[tuple[int, int]], what: str) -> None:
+    """Refuse, before decoding, frames whose decoded pixels (`sizes`: (width, height) from the file headers)
+    would not fit the host memory this process can still get (`resources.host_available_bytes`, with the
+    safety factor every refusal applies): Linux kills an over-committed process without an exception."""
+    needed = DECODED_BYTES_PER_PIXEL * sum(w * h for w, h in sizes)
+    available = resources.host_available_bytes()
+    if available is not None and needed > resources.SAFETY * available:
+        largest = max(sizes, key=lambda size: size[0] * size[1])
+        raise ImageInputError(
+            f"{what}: decoding {len(sizes)} frames (up to {largest[0]}x{largest[1]}) needs about "
+            f"{needed / 2**30:.1f} GiB, more than {resources.SAFETY:g} x the {available / 2**30:.1f} GiB this "
+            "host has available (MemAvailable); pass fewer or smaller images"
+        )
+
+
+def _header_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the image file's header (nothing decoded); unreadable files are left to `_load_file`."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as image:
+                return image.width, image.height
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError):
+        return 0, 0
 
 
 def _load_file(path: Path) -> Image.Image:
@@ -290,7 +326,7 @@ def _frame_size_hw(frame: Image.Image | np.ndarray) -> tuple[int, int]:
     return int(frame.shape[0]), int(frame.shape[1])
 
 
-def _resize_to_float(
+def resize_to_float(
     frame: Image.Image | np.ndarray, width: int, height: int, resample: Image.Resampling
 ) -> np.ndarray:
     """Resize with PIL and convert like torchvision's ToTensor: float32 `[height, width, 3]` in [0, 1].
@@ -466,7 +502,7 @@ def preprocess_vggt(
                 f"image {name}: size {width}x{height} is too elongated for mode {mode!r} "
                 f"(a side would shrink to 0 pixels)"
             )
-        array = _resize_to_float(frame, new_width, new_height, Image.Resampling.BICUBIC)
+        array = resize_to_float(frame, new_width, new_height, Image.Resampling.BICUBIC)
         transform = [new_width / width, new_height / height, 0.0, 0.0]
         if mode == "crop" and new_height > target_size:
             start = (new_height - target_size) // 2
@@ -547,7 +583,7 @@ def preprocess_pi3(
     arrays, transforms = [], []
     for frame in loaded.frames:
         height, width = _frame_size_hw(frame)
-        arrays.append(_resize_to_float(frame, target_w, target_h, Image.Resampling.LANCZOS))
+        arrays.append(resize_to_float(frame, target_w, target_h, Image.Resampling.LANCZOS))
         transforms.append([target_w / width, target_h / height, 0.0, 0.0])
     return Preprocessed(
         images=np.stack(arrays),

@@ -38,9 +38,12 @@ import numpy as np
 from flax import nnx
 
 from jaxsparse import models
+from jaxsparse.attention import SPARSE, layer_mode
+from jaxsparse.deprecation import warn_once
 from jaxsparse.layers import chunk_rows
+from jaxsparse.resources import SAFETY, host_available_bytes
+from jaxsparse.sharding import SEQUENCE_PARALLEL
 
-SAFETY = 0.9  # fraction of the available memory a run may use
 LIMIT_VARIABLE = "JAXSPARSE_MEMORY_LIMIT"
 _FIELD_CHANNELS = 3 + 1 + 1 + 1 + 3  # world_points, world_points_conf, depth, depth_conf, depth_points
 CPU_ATTENTION_BUDGET = 4 << 20  # logits of one dense-attention step (kernels.dense XLA_LOGITS_BUDGET_BYTES)
@@ -103,9 +106,17 @@ def _work_itemsize(itemsize: int, platform: str) -> int:
     return 4 if platform == "cpu" and itemsize == 2 else itemsize
 
 
-# Copies of the mask's int32 indices a sparse backend makes (its padded table): the Triton kernel pads each row to
-# whole steps, the TPU kernel flattens them into its scalar-prefetch table; gather and the Mosaic GPU kernel read them.
-INDEX_COPIES = {"pallas": 1, "tpu_pallas": 1}
+def _index_copies(backend: str, key_blocks: int, block_k: int) -> int:
+    """Copies of the mask's int32 indices the sparse `backend` makes: the TPU kernel flattens them into its
+    scalar-prefetch table; the Triton kernel pads each row to whole steps of `128 // block_k` blocks, a copy when
+    the row does not fill them; gather and the Mosaic GPU kernel read them as they are."""
+    if backend == "tpu_pallas":
+        return 1
+    if backend == "pallas":
+        from jaxsparse.kernels.pallas_gpu import KEYS_PER_STEP
+
+        return int(key_blocks % max(1, KEYS_PER_STEP // block_k) != 0)
+    return 0
 
 
 def _half_or_full(itemsize: int) -> str:
@@ -128,16 +139,17 @@ def _mask_bytes(cfg: Any, tokens: int, query_tokens: int, sparse: Any, platform:
     """The block mask of one sparse global layer of `sparse` (a `SparseConfig`; None or dense: nothing): the
     bool map and the int32 indices of every key block per row (the counts are data) for the local query
     blocks against all key blocks, in the config's block sizes, plus the float32 working set of one row
-    chunk; plus the index copy of the backend that runs (`INDEX_COPIES`: the Triton and the TPU kernels'
-    tables), as `kernels.resolve_backend` chooses it for inputs of `itemsize` bytes on `platform`."""
-    if sparse is None or sparse.is_dense:
+    chunk; plus the index copy of the backend that runs (`_index_copies`: the TPU kernel's table, the Triton
+    kernel's padded rows), as `kernels.resolve_backend` chooses it for inputs of `itemsize` bytes on `platform`."""
+    if layer_mode(sparse) != SPARSE:
         return 0
     from jaxsparse.kernels.mask import MASK_CHUNK_BYTES
 
     heads = getattr(cfg, "num_heads", 16)
     rows, key_blocks = -(-query_tokens // sparse.block_q), -(-tokens // sparse.block_k)
     pairs = heads * rows * key_blocks
-    index_bytes = 4 * (1 + INDEX_COPIES.get(_sparse_backend(cfg, sparse, itemsize, platform), 0))
+    copies = _index_copies(_sparse_backend(cfg, sparse, itemsize, platform), key_blocks, sparse.block_k)
+    index_bytes = 4 * (1 + copies)
     return int(pairs * (1 + index_bytes)) + 4 * min(MASK_CHUNK_BYTES, 4 * pairs)  # scores, probs, sort, counts
 
 
@@ -155,7 +167,7 @@ def _dense_attention_bytes(cfg: Any, frames: int, grid: int, special: int, items
     tokens = frames * per_frame
     dtype = _half_or_full(itemsize)
     calls = [(frames, per_frame, per_frame)]  # frame attention: every frame's tokens
-    calls.append((1, frames * special, tokens) if sparse is not None and not sparse.is_dense else (1, tokens, tokens))
+    calls.append((1, frames * special, tokens) if layer_mode(sparse) == SPARSE else (1, tokens, tokens))
     worst = 0
     for batch, q_len, k_len in calls:
         q = jax.ShapeDtypeStruct((batch, q_len, heads, dim), dtype)
@@ -176,16 +188,9 @@ def sparse_of(sparse: Any, cdf_threshold: float | None, where: str) -> Any:
         return sparse
     if sparse is None and cdf_threshold is None:
         return None
-    _warn_once(where, f"{where}: pass the run's SparseConfig (or None for dense) instead of sparsity / "
-                      "cdf_threshold numbers; the numbers are accepted for one release")
+    warn_once(f"{where}: pass the run's SparseConfig (or None for dense) instead of sparsity / cdf_threshold "
+              "numbers; the numbers are accepted for one release", stacklevel=3)
     return SparseConfig(sparsity=sparse, cdf_threshold=cdf_threshold)
-
-
-@functools.cache
-def _warn_once(where: str, message: str) -> None:
-    import warnings
-
-    warnings.warn(message, DeprecationWarning, stacklevel=4)
 
 
 def _vggt_activations(cfg: Any, frames: int, height: int, width: int, itemsize: int, attention: int = 0, *,
@@ -248,7 +253,6 @@ def _width(cfg: Any) -> int:
 
 
 ACTIVATIONS = {"vggt": _vggt_activations}  # model name -> activation bytes; others use the generic rule
-SEQUENCE_PARALLEL = ("allgather", "ring")
 
 
 def sequence_parallel_bytes(model_config: Any, frames: int, image_hw: tuple[int, int], itemsize: int, devices: int,
@@ -279,7 +283,7 @@ def estimate(model_config: Any, frames: int, image_hw: tuple[int, int], sparse: 
              cdf_threshold: float | None = None) -> MemoryEstimate:
     """Estimated peak bytes per device of one forward of `frames` images of `image_hw` (preprocessed size).
 
-    sparse: the run's `SparseConfig` (None: dense); a sparse run (`SparseConfig.is_dense` decides) adds the
+    sparse: the run's `SparseConfig` (None: dense); a sparse run (`attention.layer_mode` decides) adds the
     block mask of a sparse layer (its bool map and the indices of every key block per row, in the config's
     block sizes: the counts are data), not attention logits (every backend bounds those, module docstring).
     A rho number (and `cdf_threshold`) in its place is the older spelling (warns once).
@@ -333,14 +337,8 @@ def available_bytes() -> tuple[int, str]:
         stats = device.memory_stats() or {}
         if "bytes_limit" in stats:
             return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)), f"{device.platform} bytes_limit"
-    try:
-        with open("/proc/meminfo") as handle:
-            for line in handle:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024, "MemAvailable"
-    except OSError:
-        pass
-    return 1 << 62, "unknown (no /proc/meminfo)"
+    host = host_available_bytes()
+    return (1 << 62, "unknown (no /proc/meminfo)") if host is None else (host, "MemAvailable")
 
 
 def _gib(value: int) -> str:

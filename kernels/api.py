@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from jaxsparse.kernels import gpu_dispatch
 from jaxsparse.kernels.dense import dense_attention
 from jaxsparse.kernels.gather import gather_attention
-from jaxsparse.kernels.mask import BlockMask
+from jaxsparse.kernels.mask import BLOCK_K, BLOCK_Q, BlockMask
 from jaxsparse.kernels.pallas_gpu import pallas_attention
 from jaxsparse.kernels.pallas_mosaic_gpu import mosaic_gpu_attention
 from jaxsparse.kernels.pallas_tpu import SUPPORTED_DTYPES as TPU_PALLAS_DTYPES
@@ -24,8 +24,8 @@ def check_backend(backend: str, where: str) -> None:
         raise ValueError(f"{where}: backend must be one of {BACKENDS}, got {backend!r}")
 
 
-def resolve_backend(backend: str, dtype, platform: str | None = None, *, head_dim: int = 64, block_q: int = 128,
-                    block_k: int = 64, sinks: bool = True, compute_capability: str | None = None) -> str:
+def resolve_backend(backend: str, dtype, platform: str | None = None, *, head_dim: int = 64, block_q: int = BLOCK_Q,
+                    block_k: int = BLOCK_K, sinks: bool = True, compute_capability: str | None = None) -> str:
     """The concrete backend of `backend` for inputs of `dtype` on `platform` (default: this process's).
 
     `auto` is `tpu_pallas` (the Mosaic TPU kernel) on TPU for bf16/fp32 inputs; on GPU the first of

@@ -23,19 +23,22 @@ class _StandInModel(nnx.Module):
     def __init__(self):
         self.weight = nnx.Param(jnp.ones((3,)))
 
-    def __call__(self, images, sparse=None):
+    def __call__(self, images, options=None):
         return {"depth": images @ self.weight[...]}
 
 
 def test_gpu_check_dry_run(tmp_path, monkeypatch):
     import jaxsparse
     from jaxsparse.benchmarks import gpu
-    from jaxsparse.models.vggt import VGGT
 
     # The model step uses only the public API: load_model(None, model=, preset=, dtype=) and
-    # model(images, sparse=SparseConfig); check those signatures, then run the step on a stand-in.
+    # model(images, options=ForwardOptions); check those signatures, then run the step on a stand-in.
+    from jaxsparse.models import ForwardOptions
+    from jaxsparse.models.vggt import VGGT
+
     inspect.signature(jaxsparse.load_model).bind(None, model="vggt", preset="vggt-1b", dtype="bfloat16")
-    inspect.signature(VGGT.__call__).bind(None, jnp.zeros((1, 2, 28, 28, 3)), sparse=jaxsparse.SparseConfig(0.75))
+    options = ForwardOptions(sparse=jaxsparse.SparseConfig(0.75))
+    inspect.signature(VGGT.__call__).bind(None, jnp.zeros((1, 2, 28, 28, 3)), options=options)
     calls = []
     monkeypatch.setattr(jaxsparse, "load_model", lambda checkpoint, **kw: calls.append(kw) or _StandInModel())
 

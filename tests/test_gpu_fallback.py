@@ -121,7 +121,7 @@ def test_gpu_fallback_memory_estimate_follows_the_chosen_paths(on_gpu, monkeypat
     monkeypatch.setattr(gpu_dispatch, "compute_capability", lambda: "8.0")  # the Triton kernel's index copy
     cfg = models.spec("vggt").preset("small")
     sparse = jaxsparse.SparseConfig(sparsity=0.5)
-    tokens = 4 * 81  # 4 frames of 126 x 126: 9 x 9 patches
+    tokens = 5 * 81  # 5 frames of 126 x 126 (9 x 9 patches): 4 x 7 blocks, an odd row the Triton kernel pads
     with pytest.warns(KernelFallbackWarning):
         fell_back = (memory._mask_bytes(cfg, tokens, tokens, sparse, "gpu", 2),
                      memory._dense_attention_bytes(cfg, 4, 81, 5, 2, "gpu", sparse))
@@ -132,7 +132,7 @@ def test_gpu_fallback_memory_estimate_follows_the_chosen_paths(on_gpu, monkeypat
     works = (memory._mask_bytes(cfg, tokens, tokens, sparse, "gpu", 2),
              memory._dense_attention_bytes(cfg, 4, 81, 5, 2, "gpu", sparse))
     estimate_works = memory.estimate(cfg, 4, (126, 126), sparse, "bfloat16", platform="gpu")
-    pairs = cfg.num_heads * 3 * 6  # 3 query blocks x 6 key blocks of 324 patch tokens, per head
+    pairs = cfg.num_heads * 4 * 7  # per head
     assert works[0] - fell_back[0] == 4 * pairs  # the Triton kernel pads a copy of the indices; gather reads them
     assert works[1] == 0  # cuDNN's flash attention holds no logits
     # XLA's fallback holds the largest call's float32 logits and their exponentials: the frame attention

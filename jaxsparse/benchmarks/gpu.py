@@ -88,9 +88,10 @@ def step_info(records: StepRecords, sizes: Sizes, args) -> None:
 def step_auto(records: StepRecords, sizes: Sizes, args) -> None:
     """What `auto` runs for VGGT's global attention (sparse and dense) after the probes, and any fallback."""
     from jaxsparse.kernels import choose_dense_implementation, gpu_dispatch, resolve_backend
+    from jaxsparse.kernels.mask import BLOCK_K, BLOCK_Q
 
     for dtype in ("bfloat16", "float32"):
-        record = {"dtype": dtype, "head_dim": sizes.head_dim, "block_q": 128, "block_k": 64, "sinks": True}
+        record = {"dtype": dtype, "head_dim": sizes.head_dim, "block_q": BLOCK_Q, "block_k": BLOCK_K, "sinks": True}
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", gpu_dispatch.KernelFallbackWarning)
             start = time.perf_counter()
@@ -109,7 +110,8 @@ def step_auto(records: StepRecords, sizes: Sizes, args) -> None:
 
 
 def step_model(records: StepRecords, sizes: Sizes, args) -> None:
-    """One program of VGGT end to end (dense, or sparse at each rho of the config), through the public API."""
+    """One program of VGGT end to end (dense, or sparse at each rho of the config), through the public API:
+    `load_model` and `model(images, options=ForwardOptions(...))`."""
     from flax import nnx
 
     import jaxsparse
@@ -131,24 +133,23 @@ def step_model(records: StepRecords, sizes: Sizes, args) -> None:
                               "load_seconds": time.perf_counter() - start,
                               "bytes_after_load": memory_stat("bytes_in_use")}
     configs = [jaxsparse.SparseConfig(sparsity=rho) for rho in rhos]
-    program = configs[0].program()  # rho traced: one compiled program serves every rho of the config
+    options = models.ForwardOptions(sparse=configs[0])  # dense: sparse None; else rho is the program's data
+    program = options.program()  # one compiled program serves every rho of the config
 
     def forward(state, images, rule):
-        sparse = configs[0] if configs[0].is_dense else program.with_rule(rule)
-        return nnx.merge(graphdef, state)(images, sparse=sparse)
+        return nnx.merge(graphdef, state)(images, options=program.with_selection(rule))
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", gpu_dispatch.KernelFallbackWarning)
-        compiled, common["compile_seconds"] = compile_timed(forward, state, images, configs[0].selection())
+        compiled, common["compile_seconds"] = compile_timed(forward, state, images, options.selection())
     common["fallback_warnings"] = [str(w.message) for w in caught
                                    if issubclass(w.category, gpu_dispatch.KernelFallbackWarning)]
     common["kernel_decisions"] = gpu_dispatch.decisions()  # what this forward ran (after the probes)
-    estimate = memory.estimate(cfg, sizes.model_frames, (sizes.image_size,) * 2,
-                               None if configs[0].is_dense else configs[0], "bfloat16")
+    estimate = memory.estimate(cfg, sizes.model_frames, (sizes.image_size,) * 2, options.sparse, "bfloat16")
     common["estimate_bytes"] = estimate.total
     for rho, config in zip(rhos, configs, strict=True):
         record = {**common, "sparsity": rho}
-        rule = config.selection()
+        rule = models.ForwardOptions(sparse=config).selection()
         times = []
         records.payload["partial"] = record  # visible if the runs are cut off
         for _ in range(1 + sizes.model_repeats):

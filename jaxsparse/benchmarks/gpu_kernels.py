@@ -32,9 +32,10 @@ def _unsupported(name: str, dtype, compute: str | None, sizes: Sizes) -> str | N
         return None
     if compute is not None:
         return "compute_dtype is a Triton kernel option (the Mosaic GPU kernel takes 16-bit inputs as they are)"
+    from jaxsparse.kernels.mask import BLOCK_K, BLOCK_Q
     from jaxsparse.kernels.pallas_mosaic_gpu import unsupported_reason
 
-    reason = unsupported_reason(dtype, sizes.head_dim, 128, 64)
+    reason = unsupported_reason(dtype, sizes.head_dim, BLOCK_Q, BLOCK_K)
     return None if reason is None else f"{reason} (under auto such inputs run on the Triton kernel)"
 
 
