@@ -13,6 +13,7 @@ from jaxsparse.kernels.mask import (
     ratio_block_count,
 )
 from jaxsparse.kernels.pallas_gpu import pallas_attention
+from jaxsparse.kernels.pallas_mosaic_gpu import mosaic_gpu_attention
 from jaxsparse.kernels.pallas_tpu import tpu_pallas_attention
 from jaxsparse.kernels.reference import masked_attention
 
@@ -26,6 +27,7 @@ __all__ = [
     "dense_attention",
     "gather_attention",
     "masked_attention",
+    "mosaic_gpu_attention",
     "pallas_attention",
     "predict_block_mask",
     "ratio_block_count",
