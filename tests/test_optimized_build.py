@@ -24,7 +24,7 @@ def test_parity_at_the_default_xla_optimization_level():
     flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(
         "--xla_backend_optimization_level"))
     env = {**os.environ, "XLA_FLAGS": flags, "JAXSPARSE_TEST_XLA_OPTIMIZATION": "default"}
-    done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", *PARITY], cwd=REPO,
-                          env=env, capture_output=True, text=True, timeout=1200)
+    command = [sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", *PARITY]
+    done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)
     assert done.returncode == 0, done.stdout[-6000:] + done.stderr[-2000:]
     assert " passed" in done.stdout, done.stdout[-2000:]  # (without fixtures, outside CI, those tests skip)
