@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 
 # XLA compiles every test program (2,000 and more per run); most of that time is LLVM optimizing the generated
 # CPU code. The tests run it at -O0 (XLA's HLO passes, fusion and buffer assignment are unchanged; only the
@@ -13,9 +15,27 @@ import os
 if os.environ.get("JAXSPARSE_TEST_XLA_OPTIMIZATION", "0") != "default":
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
+# One persistent compilation cache for the whole run, shared by the xdist workers and every subprocess the
+# tests start (JAX reads these variables at start-up): tests that build the same program in another file,
+# worker or process (the same model and shapes under a fresh `jax.jit`) load it instead of compiling it again.
+# The controller makes a new folder per run, so no program of an earlier run answers (set
+# JAX_COMPILATION_CACHE_DIR yourself to keep one between runs).
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxsparse-tests-xla-")
+    _OWN_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"]
+else:
+    _OWN_CACHE = None
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
 import pytest  # noqa: E402
 
 from jaxsparse import api  # noqa: E402
+
+
+def pytest_unconfigure(config) -> None:
+    if _OWN_CACHE and not hasattr(config, "workerinput"):  # the controller (or a run without workers)
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 def pytest_xdist_auto_num_workers(config) -> int:
