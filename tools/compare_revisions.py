@@ -30,6 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def export_revision(rev: str, into: Path) -> Path:
     """`rev` of this repository as an importable tree under `into` (returns the folder to put on PYTHONPATH)."""
+    into.mkdir(parents=True, exist_ok=True)
     archive = into / "source.tar"
     with archive.open("wb") as handle:
         subprocess.run(["git", "-C", str(REPO), "archive", rev], stdout=handle, check=True)
