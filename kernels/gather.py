@@ -5,9 +5,11 @@ mask and attended with an online softmax, a step of `blocks_per_step` key blocks
 number of steps of a chunk follows the largest count in that chunk (a data-dependent trip count),
 so shapes stay static under jit while a selected block is never dropped, whatever the rule selects;
 work is proportional to the selected blocks, not to the mask's capacity. The remainder of a count
-past the whole steps is taken in steps of halving size (one conditional step per bit of it), so a
-row of n blocks computes exactly n blocks: with rho a traced value every row of the ratio rule has
-the same count, and no step is padded.
+past the whole steps is one more step, of the smallest size on a quarter-power-of-two grid that holds
+it (`quarter_grid`; a switch over those sizes), so with rho a traced value a row of n blocks computes
+fewer than n + n/4 slots beyond its whole steps, in one step. (Halving steps, one per bit of the
+remainder, compute exactly n but cost 22% more time at rho 0.9 and 8352 tokens: a step's overhead
+outweighs the padded slots.)
 """
 
 from __future__ import annotations
@@ -35,10 +37,16 @@ from jaxsparse.kernels.mask import BlockMask
 # Keys per online-softmax step when `blocks_per_step` is not given, and the float32 logits one step
 # holds (the query blocks of a chunk times the keys of a step). As in the dense kernel, bigger steps
 # measured faster on the dev CPU: 2048 keys and 4 MiB ran 1.36x faster than 512 keys and 1 MiB at
-# 8352 tokens x 16 heads, sparsity 0.75. A row whose count is not a multiple of the step pads its
-# last step (masked), so a CDF-rule mask wastes at most one step's slots per chunk.
+# 8352 tokens x 16 heads, sparsity 0.75. The rows of a chunk run as many steps as its largest count
+# needs; a CDF-rule row with fewer blocks has its surplus slots masked.
 DEFAULT_KEYS_PER_STEP = 2048
 DEFAULT_STEP_LOGITS_BYTES = 4 << 20
+
+
+def quarter_grid(step: int) -> list[int]:
+    """Step sizes 1..step on a grid of a quarter of the power of two below each (1-7, 8, 10, 12, 14, 16, 20,
+    ..): the smallest one holding n slots exceeds n by less than 25%."""
+    return [n for n in range(1, step + 1) if n % max(1, (1 << (n.bit_length() - 1)) // 4) == 0]
 
 
 @functools.partial(jax.jit, static_argnames=("scale", "blocks_per_step", "chunk_bytes"))
@@ -80,7 +88,7 @@ def gather_attention(
     # Whole steps of `step` blocks (a power of two, so the remainder of a count splits into halving steps).
     step = min(blocks_per_step or max(1, DEFAULT_KEYS_PER_STEP // block_k), cap)
     step = 1 << (step.bit_length() - 1)
-    step_sizes = [step >> i for i in range(step.bit_length())]  # step, step/2, ..., 1
+    remainder_sizes = quarter_grid(step)
     step_keys = step * block_k
     logit_bytes = jnp.dtype(accumulation_dtype(q.dtype)).itemsize
     num_chunks, blocks_per_chunk = balanced_chunks(
@@ -151,13 +159,14 @@ def gather_attention(
         smallest, largest = jnp.min(chunk_counts), jnp.max(chunk_counts)
         carry = jax.lax.fori_loop(0, smallest // step, whole_step(False), carry)
         carry = jax.lax.fori_loop(smallest // step, largest // step, whole_step(True), carry)
+        # The remainder past the whole steps: one masked step whose size is the smallest of `remainder_sizes`
+        # that holds it. The switch sits under a cond: a switch that is reached costs time even when its
+        # branch does nothing (measured: 1.4x at rho 0.75, where no row has a remainder).
         start = largest // step * step
-        for size in step_sizes[1:]:
-            take = (largest - start) >= size
-            carry = jax.lax.cond(
-                take, lambda c, s=start, n=size: attend_step(s, n, c, q_chunk, flat_idx, chunk_counts),
-                lambda c: c, carry)
-            start = start + jnp.where(take, size, 0)
+        remainder = largest - start
+        branch = jnp.searchsorted(jnp.asarray(remainder_sizes, jnp.int32), remainder, side="left")
+        branches = [lambda c, n=n: attend_step(start, n, c, q_chunk, flat_idx, chunk_counts) for n in remainder_sizes]
+        carry = jax.lax.cond(remainder > 0, lambda c: jax.lax.switch(branch, branches, c), lambda c: c, carry)
         _, denom, out = carry
         return safe_divide(out, denom).astype(q.dtype)
 
