@@ -6,10 +6,9 @@ number of steps of a chunk follows the largest count in that chunk (a data-depen
 so shapes stay static under jit while a selected block is never dropped, whatever the rule selects;
 work is proportional to the selected blocks, not to the mask's capacity. The remainder of a count
 past the whole steps is one more step, of the smallest size on a quarter-power-of-two grid that holds
-it (`quarter_grid`; a switch over those sizes), so with rho a traced value a row of n blocks computes
-fewer than n + n/4 slots beyond its whole steps, in one step. (Halving steps, one per bit of the
-remainder, compute exactly n but cost 22% more time at rho 0.9 and 8352 tokens: a step's overhead
-outweighs the padded slots.)
+it (`quarter_grid`; a switch over those sizes): with rho a traced value, a row pads fewer than a quarter
+of its remainder's slots, in one step. (One step per bit of the remainder pads nothing but took 22%
+longer at rho 0.9 and 8352 tokens: a step's overhead outweighs the padding.)
 """
 
 from __future__ import annotations
@@ -85,7 +84,7 @@ def gather_attention(
     num_q_blocks, num_k_blocks, cap = mask.num_q_blocks, mask.num_k_blocks, mask.cap
     sink_len = 0 if sink_k is None else sink_k.shape[1]
 
-    # Whole steps of `step` blocks (a power of two, so the remainder of a count splits into halving steps).
+    # Whole steps of `step` blocks (a power of two: the remainder's sizes are on its quarter grid).
     step = min(blocks_per_step or max(1, DEFAULT_KEYS_PER_STEP // block_k), cap)
     step = 1 << (step.bit_length() - 1)
     remainder_sizes = quarter_grid(step)
@@ -155,7 +154,7 @@ def gather_attention(
             return lambda t, c: attend_step(t * step, step, c, q_chunk, flat_idx, chunk_counts, masked)
 
         # Whole steps every row fills run unmasked (all of them for the ratio rule, whose counts are equal),
-        # the rest of the largest count masked: whole steps, then one conditional step per bit of the remainder.
+        # the rest of the largest count masked: whole steps, then the remainder below.
         smallest, largest = jnp.min(chunk_counts), jnp.max(chunk_counts)
         carry = jax.lax.fori_loop(0, smallest // step, whole_step(False), carry)
         carry = jax.lax.fori_loop(smallest // step, largest // step, whole_step(True), carry)
