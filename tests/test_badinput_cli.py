@@ -202,9 +202,12 @@ INTERRUPT = textwrap.dedent("""
         # to this thread: a process-wide kill may be taken by one of XLA's threads, after which a pause()
         # here would wait forever (seen under heavy load); the sleep loop lets Python run the handler
         signal.raise_signal(signal.SIGINT)
-        while True:
+        for _ in range(1200):
             time.sleep(0.05)
+        raise RuntimeError("SIGINT was not delivered within 60 s")
 
+    # a shell's background job (`pytest &`) inherits SIGINT ignored; Python's own handler, as a terminal has it
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     PlyData.write = interrupted
     sys.exit(main(sys.argv[1:]))
 """)
