@@ -302,19 +302,10 @@ def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = N
     projection: this layer's learned block-score projection (see `global_attention`).
     (Frames split over a mesh: `jaxsparse.parallel.SequenceParallel.global_attention`, the same attention.)
     """
-    per_frame = layout.special + layout.patch
 
     def attend(q, k, v):
-        extra = None
-        if layout.extra:
-            (q, q_extra), (k, k_extra), (v, v_extra) = q, k, v
-            extra = (q_extra, k_extra, v_extra)
+        q, k, v, extra = frame_rows(layout, q, k, v)
         rows, tokens, heads, dim = q.shape
-        if tokens != per_frame or rows % layout.frames:
-            raise ValueError(
-                f"frames_global_attention: q of shape {q.shape} does not hold rows of {layout.frames} frames "
-                f"x {per_frame} tokens ({layout})"
-            )
 
         def joined(a, tail):
             seq = a.reshape(rows // layout.frames, layout.frame_tokens, heads, dim)
@@ -328,6 +319,21 @@ def frames_global_attention(layout: TokenLayout, config: SparseConfig | None = N
         return (framed if extra is None else (framed, out[:, layout.frame_tokens :])), stats
 
     return attend
+
+
+def frame_rows(layout: TokenLayout, q, k, v) -> tuple[jax.Array, jax.Array, jax.Array, tuple | None]:
+    """`frames_global_attention`'s inputs checked: (q, k, v `[B*F, S+P, H, D]`, extra), extra the
+    global-only tokens' (q, k, v) `[B, E, H, D]` when `layout.extra` (q, k, v then arrive as pairs), else None."""
+    extra = None
+    if layout.extra:
+        (q, q_extra), (k, k_extra), (v, v_extra) = q, k, v
+        extra = (q_extra, k_extra, v_extra)
+    rows, tokens = q.shape[:2]
+    per_frame = layout.special + layout.patch
+    if tokens != per_frame or rows % layout.frames:
+        raise ValueError(f"frames_global_attention: q of shape {q.shape} does not hold rows of {layout.frames} "
+                         f"frames x {per_frame} tokens ({layout})")
+    return q, k, v, extra
 
 
 def split_tokens(x: jax.Array, layout: TokenLayout) -> tuple[jax.Array, jax.Array]:

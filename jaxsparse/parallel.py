@@ -514,14 +514,8 @@ def frames_global_attention(layout: attn_lib.TokenLayout, config: attn_lib.Spars
     per_frame = layout.special + layout.patch
 
     def attend(q, k, v):
-        extra = None
-        if layout.extra:
-            (q, q_extra), (k, k_extra), (v, v_extra) = q, k, v
-            extra = (q_extra, k_extra, v_extra)
+        q, k, v, extra = attn_lib.frame_rows(layout, q, k, v)
         rows, tokens, heads, dim = q.shape
-        if tokens != per_frame or rows % layout.frames:
-            raise ValueError(f"frames_global_attention: q of shape {q.shape} does not hold rows of {layout.frames} "
-                             f"frames x {per_frame} tokens ({layout})")
         shape = (rows // layout.frames, layout.frames, per_frame, heads, dim)
         stats_dtype = jnp.promote_types(q.dtype, jnp.float32)
         local = functools.partial(_local_global_attention, layout=layout, config=config, variant=parallel.variant,
