@@ -19,28 +19,13 @@ from jaxsparse.kernels import (
 from jaxsparse.kernels.pallas_gpu import TRITON_AVAILABLE
 
 from tests.gpu_lowering import lower_for_cuda
-
-# Rows of a 3 x 6 block map (key block 5 is the partial one when k_len = 330): empty, one block
-# (the partial one), an even and an odd count ending at the partial block, an odd count without it,
-# and every block.
-ROWS = (
-    [[], [5], [4, 5], [1, 3, 5]],
-    [[0, 2, 4], [0, 1, 2, 3, 4, 5], [2], [0, 3]],
-)
-
-
-def _selected(rows_per_head: tuple, num_q_blocks: int, num_k_blocks: int) -> np.ndarray:
-    selected = np.zeros((1, len(rows_per_head), num_q_blocks, num_k_blocks), bool)
-    for h, rows in enumerate(rows_per_head):
-        for i in range(num_q_blocks):
-            selected[0, h, i, rows[i % len(rows)]] = True
-    return selected
+from tests.mosaic_interpret_cases import ROWS, selected_map  # the block rows both GPU kernels are tested on
 
 
 def _aligned() -> np.ndarray:
     """A 3 x 5 block map for k_len = 320 (no partial key block) with counts 0 to 5."""
     rows = ([[], [4], [0, 1, 2], [0, 1, 2, 3, 4]], [[1, 3], [2], [0, 1, 2, 3], [3, 4]])
-    return _selected(rows, 3, 5)
+    return selected_map(rows, 3, 5)
 
 
 def _inputs(dtype, q_len=300, k_len=330, sink_len=7, heads=2, dim=48, seed=0):
@@ -58,7 +43,7 @@ def test_sparse_pallas_interpret_pairs_of_blocks_match_masked():
     # Two 64-key blocks per step: odd counts leave a masked half tile, the partial key block (10 of
     # 64 keys valid) is last in its row, 150 sinks are one full 128-key tile plus a masked partial one.
     q, k, v, sink_k, sink_v = _inputs(jnp.float32, sink_len=150)
-    mask = block_mask_from_selected(jnp.asarray(_selected(ROWS, 3, 6)), q_len=300, k_len=330)
+    mask = block_mask_from_selected(jnp.asarray(selected_map(ROWS, 3, 6)), q_len=300, k_len=330)
     out = jax.jit(functools.partial(pallas_attention, interpret=True, blocks_per_step=2))(q, k, v, mask, sink_k, sink_v)
     assert out.dtype == jnp.float32
     _assert_close(out, masked_attention(q, k, v, mask, sink_k, sink_v), 1e-5)
@@ -68,7 +53,7 @@ def test_sparse_pallas_interpret_bf16_single_blocks_match_masked():
     # One block per step, bf16, 7 sinks, no empty row: every row runs its last, masked step.
     q, k, v, sink_k, sink_v = _inputs(jnp.bfloat16)
     rows = tuple([row for row in head if row] for head in ROWS)
-    mask = block_mask_from_selected(jnp.asarray(_selected(rows, 3, 6)), q_len=300, k_len=330)
+    mask = block_mask_from_selected(jnp.asarray(selected_map(rows, 3, 6)), q_len=300, k_len=330)
     out = jax.jit(functools.partial(pallas_attention, interpret=True, blocks_per_step=1))(q, k, v, mask, sink_k, sink_v)
     assert out.dtype == jnp.bfloat16
     _assert_close(out, masked_attention(q, k, v, mask, sink_k, sink_v), 2e-2)
