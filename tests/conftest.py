@@ -6,14 +6,28 @@ import os
 import shutil
 import tempfile
 
+
 # XLA compiles every test program (2,000 and more per run); most of that time is LLVM optimizing the generated
 # CPU code. The tests run it at -O0 (XLA's HLO passes, fusion and buffer assignment are unchanged; only the
 # machine code is less optimized), which cuts the suite's time about 3x; tests/test_optimized_build.py runs
-# the fixture parity of the models at XLA's default level in a subprocess, the build users run.
+# the fixture parity of the models in a subprocess without these flags, the build users run.
 # JAXSPARSE_TEST_XLA_OPTIMIZATION=default runs the whole suite at the default level. Set before jax starts
 # its CPU client (subprocesses the tests start inherit it).
+def _test_build_flags() -> tuple[str, ...]:
+    """The XLA flags of the test build. On jaxlib 0.10 also XLA CPU's elemental emitters in place of its
+    fusion emitters (MLIR): half the backend compile time of a model forward, within the same numbers
+    (the fixture tolerances hold); later jaxlibs have only the fusion emitters (and abort on the flag)."""
+    from importlib.metadata import version
+
+    flags = ("--xla_backend_optimization_level=0",)
+    if version("jaxlib").startswith("0.10."):
+        flags += ("--xla_cpu_use_fusion_emitters=false",)
+    return flags
+
+
+TEST_BUILD_FLAGS = _test_build_flags()
 if os.environ.get("JAXSPARSE_TEST_XLA_OPTIMIZATION", "0") != "default":
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+    os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *TEST_BUILD_FLAGS]).strip()
 
 # One persistent compilation cache for the whole run, shared by the xdist workers and every subprocess the
 # tests start (JAX reads these variables at start-up): tests that build the same program in another file,

@@ -1,9 +1,10 @@
-"""VGGT's fixture parity and the sparse backends' agreement at XLA's default optimization level.
+"""VGGT's fixture parity and the sparse backends' agreement in the build users run.
 
-The suite compiles at XLA's -O0 for speed (tests/conftest.py); users run the default level. This runs
-VGGT's parity test against upstream's numbers (its blocks, heads and geometry are what pi3 and MapAnything
-are built from) and the check of every sparse backend against the dense reference once more, in a
-subprocess at the default level, so the optimized machine code is held to the same tolerances.
+The suite compiles with the test build's flags for speed (XLA's -O0, and on jaxlib 0.10 its elemental
+emitters: `TEST_BUILD_FLAGS` in tests/conftest.py); users run XLA's defaults. This runs VGGT's parity test
+against upstream's numbers (its blocks, heads and geometry are what pi3 and MapAnything are built from) and
+the check of every sparse backend against the dense reference once more, in a subprocess without those
+flags, so the optimized machine code is held to the same tolerances.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tests.conftest import TEST_BUILD_FLAGS
+
 REPO = Path(__file__).resolve().parents[1]
 PARITY = (
     "tests/test_vggt_model.py::test_vggt_outputs_match_upstream",
@@ -21,8 +24,7 @@ PARITY = (
 
 
 def test_parity_at_the_default_xla_optimization_level():
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(
-        "--xla_backend_optimization_level"))
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if f not in TEST_BUILD_FLAGS)
     env = {**os.environ, "XLA_FLAGS": flags, "JAXSPARSE_TEST_XLA_OPTIMIZATION": "default"}
     command = [sys.executable, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", *PARITY]
     done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)

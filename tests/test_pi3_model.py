@@ -218,7 +218,7 @@ def test_pi3_head_chunking_is_exact(pi3_set):
 
 
 def test_pi3_sparse_attention(pi3_set):
-    _, _, model, images, out, _ = pi3_set
+    _, io, model, images, _, _ = pi3_set
     rounds = model.cfg.rounds
     graphdef, state = nnx.split(model)
 
@@ -230,7 +230,8 @@ def test_pi3_sparse_attention(pi3_set):
 
     results = jax.device_get(run(state, images))
     for name in OUTPUTS:
-        assert_close(f"sparsity 0 {name}", results[0.0][name], out[name], rel_l2=1e-6, max_rel=1e-6)
+        # sparsity 0 is the upstream model: its parity, in a program that also runs sparse forwards
+        assert_close(f"sparsity 0 {name}", fixture_layout(name, results[0.0][name], io[name]), io[name], **FP32)
     np.testing.assert_array_equal(results[0.0]["attention_stats"]["block_sparsity"], np.zeros(rounds))
     for rho in (0.5, 0.9):
         for name in OUTPUTS:

@@ -39,7 +39,7 @@ def test_track_api_matches_upstream_and_shares_the_forward(tracked):
 @pytest.mark.parametrize("orientation", ("landscape", "portrait"))
 def test_track_maps_queries_through_preprocessing(tracked, orientation):
     io, _, model = tracked
-    frames = (io["images"].transpose(0, 2, 3, 1) * 255).round().astype(np.uint8)
+    frames = (io["images"][:2].transpose(0, 2, 3, 1) * 255).round().astype(np.uint8)  # 2 frames at 518 px
     if (orientation == "portrait") == (frames.shape[1] < frames.shape[2]):
         frames = frames.transpose(0, 2, 1, 3)  # the other orientation of the same frames
     height, width = frames.shape[1:3]

@@ -88,11 +88,14 @@ def test_reconstruct_single_grayscale_and_rgba_images(converted, tmp_path):
     gray = (rng.random((70, 98)) * 255).astype(np.uint8)
     rec = jaxsparse.reconstruct(gray, sparsity=0.5, model=model, preprocess="none")  # one [H, W] image
     assert rec.world_points.shape == (1, 70, 98, 3) and np.all(np.isfinite(rec.world_points))
-    rgba = (rng.random((60, 90, 4)) * 255).astype(np.uint8)
+    rgba = (rng.random((70, 98, 4)) * 255).astype(np.uint8)
     Image.fromarray(rgba, "RGBA").save(tmp_path / "a.png")
     Image.fromarray(gray, "L").save(tmp_path / "b.png")
-    rec = jaxsparse.reconstruct([tmp_path / "a.png", tmp_path / "b.png"], sparsity=0.5, model=model)
-    assert rec.images.shape[0] == 2 and rec.images.shape[2] == 518
+    # files read as RGB (the upstream crop to 518 px is covered by tests/test_reconstruct_track.py)
+    rec = jaxsparse.reconstruct([tmp_path / "a.png", tmp_path / "b.png"], sparsity=0.5, model=model,
+                                preprocess="none")
+    assert rec.images.shape == (2, 70, 98, 3)
+    np.testing.assert_allclose(rec.images[1], np.repeat(gray[..., None] / 255.0, 3, axis=-1), atol=1e-6)
     assert np.all(np.isfinite(rec.depth))
 
 
