@@ -34,11 +34,14 @@ from jaxsparse.kernels.common import (
 from jaxsparse.kernels.mask import BlockMask
 
 # Keys per online-softmax step when `blocks_per_step` is not given, and the float32 logits one step
-# holds (the query blocks of a chunk times the keys of a step). As in the dense kernel, bigger steps
+# holds (the query blocks of a chunk times the keys of a step). As in the dense kernel, big steps
 # measured faster on the dev CPU: 2048 keys and 4 MiB ran 1.36x faster than 512 keys and 1 MiB at
-# 8352 tokens x 16 heads, sparsity 0.75. The rows of a chunk run as many steps as its largest count
-# needs; a CDF-rule row with fewer blocks has its surplus slots masked.
-DEFAULT_KEYS_PER_STEP = 2048
+# 8352 tokens x 16 heads, sparsity 0.75. 1024 keys run as fast there and hold twice the query blocks
+# in a chunk, which pays where a row's count is below a whole step: at 8192 patch tokens, rho 0.9
+# (12 blocks of 64), 2048 keys took 1.06x the time of the static-rho kernel, 1024 keys 0.99x. The rows
+# of a chunk run as many steps as its largest count needs; a CDF-rule row with fewer blocks has its
+# surplus slots masked.
+DEFAULT_KEYS_PER_STEP = 1024
 DEFAULT_STEP_LOGITS_BYTES = 4 << 20
 
 
