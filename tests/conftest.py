@@ -52,6 +52,26 @@ def pytest_unconfigure(config) -> None:
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
+# The files that take longest (about 40-100 s each on 2 cores), first: `--dist loadfile` hands out files in
+# collection order, and a worker that draws a long one last runs it alone while the other waits.
+LONGEST_FIRST = (
+    "test_sharding.py",
+    "test_sparse_attention.py",
+    "test_traced_sparsity.py",
+    "test_analysis_notebook.py",
+    "test_reconstruct_track.py",
+    "test_analysis_selectors.py",
+    "test_mapanything_model.py",
+    "test_projections.py",
+    "test_reconstruct_notebook.py",
+)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file keeps its order
+
+
 def pytest_xdist_auto_num_workers(config) -> int:
     """`-n auto` (pyproject's addopts): one worker per core, at most 4 (each holds its compiled programs)."""
     return max(1, min(os.cpu_count() or 1, 4))
