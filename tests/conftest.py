@@ -16,7 +16,8 @@ import tempfile
 def _test_build_flags() -> tuple[str, ...]:
     """The XLA flags of the test build. On jaxlib 0.10 also XLA CPU's elemental emitters in place of its
     fusion emitters (MLIR): half the backend compile time of a model forward, within the same numbers
-    (the fixture tolerances hold); later jaxlibs have only the fusion emitters (and abort on the flag)."""
+    (the fixture tolerances hold). jaxlib 0.12 has only the fusion emitters and aborts on the flag; 0.11 was
+    not tried, so the flag is set for 0.10.x alone."""
     from importlib.metadata import version
 
     flags = ("--xla_backend_optimization_level=0",)

@@ -95,6 +95,8 @@ def test_reconstruct_single_grayscale_and_rgba_images(converted, tmp_path):
     rec = jaxsparse.reconstruct([tmp_path / "a.png", tmp_path / "b.png"], sparsity=0.5, model=model,
                                 preprocess="none")
     assert rec.images.shape == (2, 70, 98, 3)
+    alpha = rgba[..., 3:] / 255.0  # alpha composited onto white (PIL's integer rounding: within one level)
+    np.testing.assert_allclose(rec.images[0], (rgba[..., :3] / 255.0) * alpha + (1 - alpha), atol=1.01 / 255)
     np.testing.assert_allclose(rec.images[1], np.repeat(gray[..., None] / 255.0, 3, axis=-1), atol=1e-6)
     assert np.all(np.isfinite(rec.depth))
 
